@@ -1,0 +1,139 @@
+"""The one place that reads and writes ivfc sample EXRs (``<key>.maps.exr``).
+
+Layout of a sample EXR (single part, scanline, ZIP compression so the apt ``exrheader`` 3.1 reads it):
+
+* coordinate channels ``nocs.R/G/B``, ``ivfc.R/G/B``, ``ball.R/G/B``: NOCS coordinates in [-0.5, 0.5],
+  0 where not covered; float32, or half with ``half=True`` (quantization <= 2.4e-4 in [-0.5, 0.5]);
+* mask channels ``mask.*``: 0/1, always stored as half (0 and 1 are exact in half; half the bytes of float);
+* ``depth.Z``: metric depth in metres, always float32 (half would lose ~1 mm at 2 m);
+* any other channel: float32 (half with ``half=True``).
+* header string attribute ``ivfc`` (conventions.EXR_META_ATTR): the sample's metadata as JSON.
+
+:func:`read_exr` returns every channel as (h, w) float32, whatever its stored type.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+
+from .. import conventions as cv
+
+HALF_EXACT_PREFIXES = ("mask.",)
+"""Channels stored as half always (their values 0/1 are exact in half)."""
+FLOAT32_ALWAYS = (cv.DEPTH_CHANNEL,)
+"""Channels stored as float32 always (metric depth)."""
+
+
+class ExrError(ValueError):
+    """An EXR that cannot be written or read; ``str(e)`` is one line ``path: reason``."""
+
+
+def _channel_dtype(name: str, half: bool) -> type:
+    if name in FLOAT32_ALWAYS:
+        return np.float32
+    if name.startswith(HALF_EXACT_PREFIXES):
+        return np.float16
+    return np.float16 if half else np.float32
+
+
+def encode_exr(channels: dict[str, np.ndarray], meta: dict, half: bool = False) -> bytes:
+    """Channels name -> (h, w) array (any real dtype, all the same shape) + JSON-able meta -> EXR bytes."""
+    if not channels:
+        raise ExrError("<exr>: no channels to write")
+    shape = None
+    pixels = {}
+    for name, arr in channels.items():
+        a = np.asarray(arr)
+        if a.ndim != 2:
+            raise ExrError(f"<exr>: channel {name!r} has shape {a.shape}, expected (h, w)")
+        if shape is None:
+            shape = a.shape
+        elif a.shape != shape:
+            raise ExrError(f"<exr>: channel {name!r} has shape {a.shape}, others {shape}")
+        # OpenEXR's python binding silently writes non-contiguous arrays wrong: always copy to C order.
+        pixels[name] = np.ascontiguousarray(a, dtype=_channel_dtype(name, half))
+    header = {
+        "compression": OpenEXR.ZIP_COMPRESSION,
+        "type": OpenEXR.scanlineimage,
+        cv.EXR_META_ATTR: json.dumps(meta, sort_keys=True, separators=(",", ":")),
+    }
+    buf = io.BytesIO()
+    OpenEXR.File(header, pixels, num_threads=0).write(buf)
+    return buf.getvalue()
+
+
+def write_exr(path: str | os.PathLike | None, channels: dict[str, np.ndarray], meta: dict,
+              half: bool = False) -> bytes:
+    """Encode (see :func:`encode_exr`) and, if ``path`` is given, write atomically (temp name + rename).
+
+    Returns the EXR bytes either way.
+    """
+    data = encode_exr(channels, meta, half)
+    if path is not None:
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            raise ExrError(f"{path}: cannot write ({e.strerror or e})") from None
+    return data
+
+
+def read_exr(src: str | os.PathLike | bytes | bytearray | memoryview,
+             stored_dtype: bool = False) -> tuple[dict[str, np.ndarray], dict]:
+    """An EXR file path or its bytes -> (channels name -> (h, w) float32, meta dict from the ``ivfc`` attribute).
+
+    ``stored_dtype=True`` keeps each channel's stored type (float16/float32/uint32) instead of float32.
+    A file without the ``ivfc`` attribute gives meta ``{}``; anything unreadable raises :class:`ExrError`.
+    """
+    if isinstance(src, (bytes, bytearray, memoryview)):
+        label, data = "<exr bytes>", bytes(src)
+    else:
+        label = str(src)
+        try:
+            data = Path(src).read_bytes()
+        except OSError as e:
+            raise ExrError(f"{label}: cannot read ({e.strerror or e})") from None
+    if len(data) < 4 or data[:4] != b"\x76\x2f\x31\x01":
+        raise ExrError(f"{label}: not an OpenEXR file (bad magic number)")
+    try:
+        f = OpenEXR.File(io.BytesIO(data), separate_channels=True, num_threads=0)
+        header = f.header()
+        chans = {name: (np.asarray(ch.pixels) if stored_dtype else np.asarray(ch.pixels, dtype=np.float32))
+                 for name, ch in f.channels().items()}
+    except Exception as e:  # the binding raises RuntimeError/OSError etc. on truncated or corrupt data
+        raise ExrError(f"{label}: corrupt OpenEXR data ({type(e).__name__}: {e})") from None
+    raw = header.get(cv.EXR_META_ATTR)
+    if raw is None:
+        return chans, {}
+    try:
+        meta = json.loads(raw)
+    except (TypeError, ValueError) as e:
+        raise ExrError(f"{label}: header attribute {cv.EXR_META_ATTR!r} is not JSON ({e})") from None
+    return chans, meta
+
+
+def read_exr_meta(src: str | os.PathLike | bytes) -> tuple[dict, dict]:
+    """Header only: (header dict as the OpenEXR binding gives it, meta dict). Cheap; no pixel decode."""
+    if isinstance(src, (bytes, bytearray, memoryview)):
+        label, stream = "<exr bytes>", io.BytesIO(bytes(src))
+    else:
+        label = str(src)
+        try:
+            stream = io.BytesIO(Path(src).read_bytes())
+        except OSError as e:
+            raise ExrError(f"{label}: cannot read ({e.strerror or e})") from None
+    try:
+        f = OpenEXR.File(stream, separate_channels=True, header_only=True)
+        header = f.header()
+    except Exception as e:
+        raise ExrError(f"{label}: corrupt OpenEXR data ({type(e).__name__}: {e})") from None
+    meta = json.loads(header.get(cv.EXR_META_ATTR, "{}"))
+    return header, meta

@@ -1,0 +1,91 @@
+"""Sample EXRs: exact float round trip, stored types, self-describing header, readable by apt exrheader."""
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from ivfc_tools import conventions as cv
+from ivfc_tools.render.exr import ExrError, read_exr, read_exr_meta, write_exr
+
+
+def _channels(h=24, w=20, seed=0):
+    rng = np.random.default_rng(seed)
+    ch = {}
+    for m in cv.COORD_MAPS:
+        for c in cv.COORD_CHANNELS[m]:
+            ch[c] = rng.uniform(-0.5, 0.5, (h, w))  # float64 in: must be stored as float32
+    for m in cv.MASK_CHANNELS:
+        ch[m] = (rng.random((h, w)) > 0.5).astype(np.uint8)
+    ch[cv.DEPTH_CHANNEL] = rng.uniform(0.3, 2.0, (h, w)).astype(np.float32)
+    return ch
+
+
+META = {"key": "scene_1_0000_2", "R": np.eye(3).tolist(), "s": 0.123456789012345, "category": "mug"}
+
+
+def test_round_trip_float32_is_exact(tmp_path):
+    ch = _channels()
+    data = write_exr(tmp_path / "a.exr", ch, META)
+    assert (tmp_path / "a.exr").read_bytes() == data
+    assert not list(tmp_path.glob("*.tmp"))
+    for src in (tmp_path / "a.exr", data):
+        out, meta = read_exr(src)
+        assert meta == META  # doubles survive (JSON string attribute, not a float32 attribute)
+        assert set(out) == set(ch)
+        for k, v in ch.items():
+            assert out[k].dtype == np.float32 and out[k].shape == (24, 20)
+            np.testing.assert_array_equal(out[k], np.asarray(v, dtype=np.float32))
+
+
+def test_half_quantizes_coords_but_not_depth_and_masks():
+    ch = _channels(seed=1)
+    out, _ = read_exr(write_exr(None, ch, META, half=True), stored_dtype=True)
+    assert out["nocs.R"].dtype == np.float16 and out["mask.visible"].dtype == np.float16
+    assert out[cv.DEPTH_CHANNEL].dtype == np.float32
+    err = np.abs(out["ivfc.G"].astype(np.float64) - ch["ivfc.G"]).max()
+    assert 1e-6 < err <= 2.5e-4  # half spacing in [0.25, 0.5) is 2^-11 -> max error 2.44e-4
+    np.testing.assert_array_equal(out[cv.DEPTH_CHANNEL], ch[cv.DEPTH_CHANNEL])
+    np.testing.assert_array_equal(out["mask.nocs"], ch["mask.nocs"])
+    full, _ = read_exr(write_exr(None, ch, META, half=False), stored_dtype=True)
+    assert full["nocs.R"].dtype == np.float32 and full["mask.nocs"].dtype == np.float16
+
+
+def test_non_contiguous_input_is_written_correctly():
+    base = np.arange(40 * 30, dtype=np.float32).reshape(40, 30)
+    view = base.T  # Fortran-ordered view: the binding would write it wrong without a copy
+    strided = np.arange(60 * 40, dtype=np.float32).reshape(60, 40)[::2]
+    out, _ = read_exr(write_exr(None, {cv.DEPTH_CHANNEL: view, "nocs.R": strided}, {}))
+    np.testing.assert_array_equal(out[cv.DEPTH_CHANNEL], view)
+    np.testing.assert_array_equal(out["nocs.R"], strided)
+
+
+def test_header_only_meta():
+    header, meta = read_exr_meta(write_exr(None, _channels(), META))
+    assert meta == META and "dataWindow" in header
+
+
+@pytest.mark.skipif(shutil.which("exrheader") is None, reason="apt openexr tools not installed")
+def test_apt_exrheader_reads_it(tmp_path):
+    write_exr(tmp_path / "s.exr", _channels(), META)
+    res = subprocess.run(["exrheader", str(tmp_path / "s.exr")], capture_output=True, text=True, timeout=30)
+    assert res.returncode == 0, res.stderr
+    assert "zip" in res.stdout
+    assert "depth.Z, 32-bit floating-point" in res.stdout
+    assert "mask.visible, 16-bit floating-point" in res.stdout
+    assert "nocs.R, 32-bit floating-point" in res.stdout
+    assert f'{cv.EXR_META_ATTR} (type string)' in res.stdout and "scene_1_0000_2" in res.stdout
+
+
+def test_clear_errors(tmp_path):
+    with pytest.raises(ExrError, match="not an OpenEXR file"):
+        read_exr(b"PNG garbage")
+    data = write_exr(None, _channels(), META)
+    with pytest.raises(ExrError, match="corrupt"):
+        read_exr(data[: len(data) // 2])
+    with pytest.raises(ExrError, match="no such file|cannot read"):
+        read_exr(tmp_path / "missing.exr")
+    with pytest.raises(ExrError, match="shape"):
+        write_exr(None, {"a": np.zeros((2, 3)), "b": np.zeros((3, 2))}, {})
+    with pytest.raises(ExrError, match="cannot write"):
+        write_exr(tmp_path / "nodir" / "x.exr", _channels(), META)
