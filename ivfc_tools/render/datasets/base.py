@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -21,7 +22,7 @@ class Instance:
     model        : model name as in the dataset (``_meta.txt`` / label ``model_list``)
     model_path   : path of the model file; ``model_kind`` says how to bring it into the NOCS frame
                    ('camera': NOCS-normalized, z-flipped in the file; 'real': metric, divide by ‖extents‖;
-                   'nocs': already in the NOCS frame)
+                   'nocs': already in the NOCS frame; 'none' with model_path None: no model (Wild6D))
     R (3, 3), t (3,) metres, s (metric bbox diagonal): X_cam = s R p_nocs + t
     size (3,)    : NOCS-normalized extents (unit norm)
     bbox_xyxy    : tight 2D box of the visible mask in source pixels, x2/y2 exclusive
@@ -34,7 +35,7 @@ class Instance:
     class_id: int
     category: str
     model: str
-    model_path: Path
+    model_path: Path | None
     model_kind: str
     R: np.ndarray
     t: np.ndarray
@@ -44,6 +45,8 @@ class Instance:
     handle_visible: bool = True
     mug_shift: np.ndarray | None = None
     mug_scale: float | None = None
+    visible_pixels: int = 0
+    """Pixels of the instance mask with valid depth (the SPD >= 64 filter counts these)."""
 
 
 @dataclass
@@ -55,6 +58,10 @@ class Frame:
     color_path, depth_path, mask_path : files of the frame (coord_path for NOCS layouts, else None)
     K (3, 3)   : intrinsics of the source image; width, height in pixels
     depth_scale: metres per depth unit after ``conventions.decode_depth`` (0.001)
+    mask_kind  : 'ids' (NOCS ``_mask.png``: ids in channel 2, 255 background) or 'binary' (Wild6D
+                 ``-mask.png``: object > 0); ``io.read_mask(path, kind)`` turns both into ids, 255 background
+    label_source : where the poses came from: 'label' (SPD ``_label.pkl`` in the dataset), 'gts' (NOCS gts),
+                 'cache' (a cached label pkl), 'derived' (computed now), 'annotation' (Wild6D pkl)
     """
 
     dataset: str
@@ -69,3 +76,99 @@ class Frame:
     instances: list[Instance] = field(default_factory=list)
     coord_path: Path | None = None
     depth_scale: float = 0.001
+    mask_kind: str = "ids"
+    label_source: str = ""
+
+
+# ------------------------------------------------------------------------------------------------ readers
+SKIP_KINDS = ("error", "filter", "unlabelled", "fixed")
+"""Kinds of :class:`Skip`: 'error' (broken/inconsistent input), 'filter' (dropped by an SPD filter, or not
+visible), 'unlabelled' (no label source for the frame), 'fixed' (kept, but repaired; see the reason)."""
+
+
+class Skip(tuple):
+    """(path, reason) of something dropped or repaired, with ``kind`` in SKIP_KINDS; unpacks as a 2-tuple."""
+
+    def __new__(cls, path, reason: str, kind: str = "error"):
+        self = super().__new__(cls, (str(path), " ".join(str(reason).split())))
+        self.kind = kind
+        return self
+
+    @property
+    def path(self) -> str:
+        return self[0]
+
+    @property
+    def reason(self) -> str:
+        return self[1]
+
+    def __reduce__(self):
+        return (Skip, (self[0], self[1], self.kind))
+
+
+class Dataset:
+    """A split of a dataset: frame listing (no image loading) and iteration over loaded :class:`Frame` s.
+
+    Subclasses implement ``_list()`` (sorted frame names) and ``_load(name)`` (one Frame; raise
+    ``io.DatasetError`` for a broken frame, call ``self._skip`` for dropped instances).
+    ``skipped`` holds every (path, reason) dropped by the last ``frames()`` pass (and ``fixed`` what was
+    repaired); nothing is dropped silently.
+    """
+
+    name: str = ""
+
+    def __init__(self, root, split: str):
+        self.root = Path(root)
+        self.split = split
+        self.skipped: list[Skip] = []
+        self._names: list[str] | None = None
+
+    # listing -------------------------------------------------------------
+    def list_frames(self) -> list[str]:
+        """Frame names of the split (e.g. 'scene_1/0000'), sorted, from the file listing only."""
+        if self._names is None:
+            self._names = list(self._list())
+        return self._names
+
+    def __len__(self) -> int:
+        return len(self.list_frames())
+
+    @property
+    def fixed(self) -> list[Skip]:
+        return [s for s in self.skipped if s.kind == "fixed"]
+
+    @property
+    def dropped(self) -> list[Skip]:
+        return [s for s in self.skipped if s.kind != "fixed"]
+
+    # loading ---------------------------------------------------------------
+    def _skip(self, path, reason: str, kind: str = "error") -> None:
+        self.skipped.append(Skip(path, reason, kind))
+
+    def frame(self, name: str) -> Frame | None:
+        """Load one frame; None (with the reason in ``skipped``) when the whole frame is dropped by a filter or
+        has no labels; raises ``io.DatasetError`` for a broken frame."""
+        return self._load(name)
+
+    def frames(self, progress: bool = False) -> "Iterator[Frame]":
+        """Yield every usable frame; a broken frame is skipped and recorded in ``skipped`` (reset per pass)."""
+        from tqdm import tqdm
+
+        from .io import DatasetError
+
+        self.skipped = []
+        names = self.list_frames()
+        for name in tqdm(names, desc=f"{self.name} {self.split}", unit="frame", disable=not progress):
+            try:
+                fr = self._load(name)
+            except DatasetError as e:
+                self._skip(e.path, e.problem, "error")
+                continue
+            if fr is not None:
+                yield fr
+
+    def _list(self):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _load(self, name: str) -> Frame | None:  # pragma: no cover - abstract
+        raise NotImplementedError

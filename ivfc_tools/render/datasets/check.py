@@ -1,0 +1,86 @@
+"""``ivfc datasets check``: validate a dataset split and count what a reader yields."""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+from ... import conventions as cv
+from . import SPLITS, open_dataset
+from .base import Skip
+from .io import DatasetError
+
+
+@dataclass
+class SplitReport:
+    """Counts of one split: frames listed/usable, instances per category, label sources, everything skipped."""
+
+    dataset: str
+    split: str
+    listed: int = 0
+    frames: int = 0
+    instances: Counter = field(default_factory=Counter)
+    sources: Counter = field(default_factory=Counter)
+    skipped: list[Skip] = field(default_factory=list)
+
+    @property
+    def errors(self) -> list[Skip]:
+        return [s for s in self.skipped if s.kind == "error"]
+
+    def by_kind(self, kind: str) -> list[Skip]:
+        return [s for s in self.skipped if s.kind == kind]
+
+
+def check_split(name: str, root, split: str, **opts) -> SplitReport:
+    """Iterate one split fully (loading every image, label and model file reference) and count."""
+    rep = SplitReport(name, split)
+    try:
+        ds = open_dataset(name, root, split, **opts)
+        rep.listed = len(ds)
+        for fr in ds.frames():
+            rep.frames += 1
+            rep.sources[fr.label_source] += 1
+            for inst in fr.instances:
+                rep.instances[inst.category] += 1
+        rep.skipped = list(ds.skipped)
+    except DatasetError as e:
+        rep.skipped.append(Skip(e.path, e.problem, "error"))
+    return rep
+
+
+def check_dataset(name: str, root, splits=None, **opts) -> list[SplitReport]:
+    """Reports of the given splits (default: all splits of the dataset)."""
+    return [check_split(name, root, s, **opts) for s in (splits or SPLITS[name])]
+
+
+def _reason_class(reason: str) -> str:
+    """Group similar reasons: digits -> '#'."""
+    import re
+
+    return re.sub(r"\d+(\.\d+)?", "#", reason)
+
+
+def format_report(reports: list[SplitReport], examples: int = 3) -> str:
+    """Human-readable text: per split counts, every error on its own line, filters grouped with examples."""
+    lines = []
+    for r in reports:
+        cats = ", ".join(f"{c} {r.instances[c]}" for c in cv.CATEGORIES if r.instances[c]) or "none"
+        src = ", ".join(f"{k} {v}" for k, v in sorted(r.sources.items())) or "none"
+        lines.append(f"{r.dataset} {r.split}: {r.frames} of {r.listed} frames usable; "
+                     f"instances {sum(r.instances.values())} ({cats}); label sources: {src}")
+        for kind in ("filter", "unlabelled", "fixed"):
+            items = r.by_kind(kind)
+            if not items:
+                continue
+            lines.append(f"  {kind}: {len(items)}")
+            groups: dict[str, list[Skip]] = {}
+            for s in items:
+                groups.setdefault(_reason_class(s.reason), []).append(s)
+            for g in groups.values():
+                lines.append(f"    {len(g)} x {g[0].reason}")
+                for s in g[:examples]:
+                    lines.append(f"      {s.path}")
+        errs = r.errors
+        if errs:
+            lines.append(f"  errors: {len(errs)}")
+            lines.extend(f"    ERROR {s.path}: {s.reason}" for s in errs)
+    return "\n".join(lines)

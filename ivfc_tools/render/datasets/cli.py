@@ -1,0 +1,80 @@
+"""``ivfc datasets``: check a dataset layout, write derived labels."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ... import conventions as cv
+
+
+def _common(f):
+    f = click.option("--dataset", "dataset", type=click.Choice(cv.DATASETS), required=True,
+                     help="Dataset layout (synth output uses the same layouts).")(f)
+    f = click.option("--root", type=click.Path(path_type=Path), required=True,
+                     help="Dataset root (holding Real/, CAMERA/, obj_models/, gts/; or test_set/ for Wild6D).")(f)
+    f = click.option("--mug-meta", "mug_meta", type=click.Path(path_type=Path), default=None,
+                     help="SPD mug_meta.pkl: output mug poses in SPD's re-centred mug frame "
+                          "(t' = t - s R shift, s' = s / scale). Default: the model file's frame.")(f)
+    f = click.option("--labels-in-mug-frame", is_flag=True,
+                     help="Label pkls without a mug_meta_applied key hold mug poses in the mug_meta frame "
+                          "(true for the SPD release).")(f)
+    return f
+
+
+@click.group("datasets")
+def datasets() -> None:
+    """Dataset readers: validate layouts, derive and cache labels."""
+
+
+@datasets.command("check")
+@_common
+@click.option("--split", default=None, help="One split (default: all splits of the dataset).")
+@click.option("--cache", "cache_dir", type=click.Path(path_type=Path), default=None,
+              help="Label cache written by `ivfc datasets labels`.")
+@click.option("--derive", is_flag=True, help="Derive poses for frames without labels (not cached by check).")
+@click.option("--examples", default=3, show_default=True, help="Example paths per filter reason.")
+def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive, examples):
+    """Validate a dataset and print per-split counts; exit 1 if any file is broken."""
+    from .check import check_dataset, format_report
+    from .io import DatasetError
+
+    try:
+        reports = check_dataset(dataset, root, [split] if split else None, cache_dir=cache_dir, derive=derive,
+                                mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame)
+    except DatasetError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(format_report(reports, examples))
+    n = sum(len(r.errors) for r in reports)
+    if n:
+        raise click.ClickException(f"{n} error(s) in {dataset} at {root}")
+
+
+@datasets.command("labels")
+@_common
+@click.option("--split", required=True, help="Split to label.")
+@click.option("--derive", is_flag=True, help="Derive poses (coord vs depth) where no gts exist.")
+@click.option("--out", "cache_dir", type=click.Path(path_type=Path), required=True,
+              help="Cache folder (mirrors the dataset tree); existing labels there are kept (resume).")
+def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir):
+    """Write gts-matched or derived labels in SPD _label.pkl format under --out; resumable."""
+    from . import open_dataset
+    from .io import DatasetError
+    from .nocs import NocsDataset, cache_labels
+
+    if dataset == "wild6d":
+        raise click.ClickException("wild6d frames are annotated; there are no labels to derive")
+    try:
+        if cache_dir.resolve() == root.resolve() or root.resolve() in cache_dir.resolve().parents:
+            raise DatasetError(cache_dir, "--out must lie outside the dataset directory")
+        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
+                          labels_in_mug_frame=labels_in_mug_frame)
+        assert isinstance(ds, NocsDataset)
+        counts = cache_labels(ds, progress=True)
+    except DatasetError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(", ".join(f"{k} {v}" for k, v in counts.items()))
+    for s in ds.skipped:
+        click.echo(f"  {s.kind}: {s.path}: {s.reason}")
+    if counts["failed"]:
+        raise click.ClickException(f"{counts['failed']} frame(s) failed")

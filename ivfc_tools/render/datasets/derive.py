@@ -1,0 +1,141 @@
+"""Pose derivation: similarity (s, R, t) from NOCS coordinates to back-projected depth, per instance.
+
+This is how train poses are obtained when no label is given (SPD does it for CAMERA train): the decoded
+``_coord.png`` points p (NOCS frame) of an instance and the camera points X back-projected from
+``_depth.png`` at the same pixels satisfy X = s R p + t; a RANSAC over minimal Umeyama fits finds the
+consensus, then iterative refits with a robust (median-absolute-deviation) threshold reject the outliers
+(mask edges, depth of an occluder, coord quantization).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ... import conventions as cv
+
+
+@dataclass
+class Alignment:
+    """Result of :func:`align_similarity`: X ≈ s R p + t.
+
+    inliers (n,) bool over the input points; rms_m: inlier residual RMS in metres.
+    """
+
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    rms_m: float
+
+    @property
+    def inlier_fraction(self) -> float:
+        return float(self.inliers.mean()) if self.inliers.size else 0.0
+
+
+def umeyama(p: np.ndarray, X: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """Least-squares similarity X ≈ s R p + t (Umeyama 1991) of points p (n, 3) -> X (n, 3); None if degenerate.
+
+    R is a proper rotation (det +1): a reflection in the SVD is removed by flipping the smallest singular axis.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    X = np.asarray(X, dtype=np.float64)
+    mp, mx = p.mean(0), X.mean(0)
+    pc, xc = p - mp, X - mx
+    var_p = (pc ** 2).sum() / len(p)
+    if var_p < 1e-12:
+        return None
+    cov = xc.T @ pc / len(p)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / var_p)
+    if not np.isfinite(s) or s <= 0:
+        return None
+    t = mx - s * R @ mp
+    return s, R, t
+
+
+def _residuals(p, X, s, R, t) -> np.ndarray:
+    return np.linalg.norm(cv.to_camera(p, s, R, t) - X, axis=1)
+
+
+def align_similarity(p: np.ndarray, X: np.ndarray, *, threshold_m: float = 0.01, iterations: int = 200,
+                     refine_steps: int = 5, min_threshold_m: float = 0.002, seed: int = 0) -> Alignment | None:
+    """Robust similarity from NOCS points p (n, 3) to camera points X (n, 3) metres; None if no consensus.
+
+    RANSAC: ``iterations`` minimal 4-point Umeyama fits, inliers = residual < ``threshold_m``; the best
+    consensus is refit, then ``refine_steps`` times the inlier set is recomputed with the threshold
+    max(min_threshold_m, 3 * 1.4826 * MAD of the inlier residuals) and refit. Deterministic (``seed``).
+    """
+    p = np.asarray(p, dtype=np.float64)
+    X = np.asarray(X, dtype=np.float64)
+    n = len(p)
+    if n < 4:
+        return None
+    rng = np.random.default_rng(seed)
+    best, best_count = None, 0
+    for _ in range(iterations):
+        idx = rng.choice(n, 4, replace=False)
+        fit = umeyama(p[idx], X[idx])
+        if fit is None:
+            continue
+        count = int((_residuals(p, X, *fit) < threshold_m).sum())
+        if count > best_count:
+            best, best_count = fit, count
+            if count == n:
+                break
+    if best is None or best_count < 4:
+        return None
+    inl = _residuals(p, X, *best) < threshold_m
+    fit = best
+    for _ in range(refine_steps + 1):
+        new = umeyama(p[inl], X[inl])
+        if new is None:
+            break
+        fit = new
+        r = _residuals(p, X, *fit)
+        med = np.median(r[inl])
+        thr = max(min_threshold_m, med + 3.0 * 1.4826 * np.median(np.abs(r[inl] - med)))
+        nxt = r < min(thr, threshold_m)
+        if nxt.sum() < 4 or np.array_equal(nxt, inl):
+            inl = nxt if nxt.sum() >= 4 else inl
+            break
+        inl = nxt
+    s, R, t = fit
+    r = _residuals(p, X, s, R, t)
+    rms = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("inf")
+    return Alignment(s=s, R=R, t=t, inliers=inl, rms_m=rms)
+
+
+def instance_points(coord: np.ndarray, depth_mm: np.ndarray, ids: np.ndarray, instance_id: int,
+                    K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NOCS points p (n, 3) and camera points X (n, 3) metres at the instance's pixels with depth > 0.
+
+    coord (h, w, 3) decoded ``_coord.png``; depth_mm (h, w) uint16; ids (h, w) decoded mask.
+    Pixels whose coord decodes to the background colour (all channels 0 in the file) are excluded.
+    """
+    sel = (ids == instance_id) & (depth_mm > 0)
+    bg = np.all(np.abs(coord - np.array([-0.5, -0.5, 0.5], np.float32)) < 1e-6, axis=-1)
+    sel &= ~bg
+    vs, us = np.nonzero(sel)
+    rays = cv.pixel_rays(K, coord.shape[1], coord.shape[0])[vs, us]
+    X = rays * (depth_mm[vs, us].astype(np.float64) * 0.001)[:, None]
+    return coord[vs, us].astype(np.float64), X
+
+
+def derive_instance(coord, depth_mm, ids, instance_id, K, *, min_points: int = 64, min_inlier_fraction: float = 0.5,
+                    seed: int = 0) -> tuple[Alignment | None, str]:
+    """Derive one instance's pose; (alignment, '') or (None, reason) when it cannot be trusted."""
+    p, X = instance_points(coord, depth_mm, ids, instance_id, K)
+    if len(p) < min_points:
+        return None, f"only {len(p)} pixels with both coord and depth (< {min_points})"
+    al = align_similarity(p, X, seed=seed)
+    if al is None:
+        return None, "no RANSAC consensus between coord and depth"
+    if al.inlier_fraction < min_inlier_fraction or al.inliers.sum() < min_points:
+        return None, (f"derivation unreliable: {al.inlier_fraction:.0%} inliers of {len(p)} points "
+                      f"(< {min_inlier_fraction:.0%})")
+    return al, ""

@@ -1,0 +1,184 @@
+"""All file reading and writing of the dataset readers, in one place.
+
+Every reader raises :class:`DatasetError` with a one-line message ``<file>: <problem>`` for a missing,
+truncated or corrupt file, so callers can report it and skip the frame.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageFile
+
+from ... import conventions as cv
+
+ImageFile.LOAD_TRUNCATED_IMAGES = False  # a truncated PNG must fail loudly, never decode half an image
+
+
+class DatasetError(ValueError):
+    """A problem with one dataset file; ``str(e)`` is one line naming the file."""
+
+    def __init__(self, path, problem: str):
+        self.path = Path(path)
+        self.problem = " ".join(str(problem).split())
+        super().__init__(f"{self.path}: {self.problem}")
+
+
+def _open_image(path) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing file")
+    try:
+        with Image.open(path) as im:
+            im.load()
+            if im.mode == "P":
+                im = im.convert("RGB")
+            arr = np.asarray(im)
+    except (OSError, SyntaxError, ValueError) as e:  # PIL: truncated / not an image / bad chunk
+        raise DatasetError(path, f"unreadable image ({e})") from None
+    return arr
+
+
+def read_color(path) -> np.ndarray:
+    """Colour image -> (h, w, 3) uint8 RGB (alpha dropped, grey expanded)."""
+    a = _open_image(path)
+    if a.dtype != np.uint8:
+        raise DatasetError(path, f"colour image has dtype {a.dtype}, expected 8-bit")
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] < 3:
+        raise DatasetError(path, f"colour image has shape {a.shape}")
+    return np.ascontiguousarray(a[..., :3])
+
+
+def read_depth(path) -> np.ndarray:
+    """``_depth.png`` -> (h, w) uint16 mm, 0 = none (REAL275/Wild6D 16-bit, CAMERA25 3-channel encoding)."""
+    a = _open_image(path)
+    if a.ndim == 3:
+        if a.dtype != np.uint8 or a.shape[2] < 3:
+            raise DatasetError(path, f"3-channel depth must be 8-bit RGB, got {a.dtype} {a.shape}")
+        return cv.decode_depth(a[..., :3])
+    if a.ndim != 2 or a.dtype not in (np.uint16, np.int32, np.uint8):
+        raise DatasetError(path, f"depth image has dtype {a.dtype} shape {a.shape}, expected 16-bit")
+    if a.dtype == np.int32 and (a.min() < 0 or a.max() > 65535):
+        raise DatasetError(path, "depth values outside 0..65535")
+    return cv.decode_depth(a)
+
+
+def read_mask(path, kind: str = "ids") -> np.ndarray:
+    """Instance mask -> (h, w) int32 ids, ``conventions.MASK_BACKGROUND`` (255) = background.
+
+    kind 'ids': NOCS ``_mask.png`` (ids in cv2 channel 2 = the file's R channel); 'binary': Wild6D
+    ``-mask.png`` (object where > 127, returned as id 1).
+    """
+    a = _open_image(path)
+    if a.ndim == 3 and a.shape[2] == 4:
+        a = a[..., :3]
+    ids = cv.decode_mask(a)
+    if kind == "binary":
+        return np.where(ids > 127, 1, cv.MASK_BACKGROUND).astype(np.int32)
+    if kind != "ids":
+        raise ValueError(f"unknown mask kind {kind!r}")
+    return ids
+
+
+def read_coord(path) -> np.ndarray:
+    """``_coord.png`` -> (h, w, 3) float32 NOCS coordinates (garbage on background; select with the mask)."""
+    a = _open_image(path)
+    if a.ndim != 3 or a.shape[2] < 3 or a.dtype != np.uint8:
+        raise DatasetError(path, f"coord map must be 8-bit RGB, got {a.dtype} {a.shape}")
+    return cv.decode_coord(a[..., :3])
+
+
+def read_pkl(path):
+    """Unpickle a file (latin1 for Python-2 pickles of the NOCS/SPD releases)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing file")
+    try:
+        with open(path, "rb") as f:
+            return pickle.load(f, encoding="latin1")
+    except Exception as e:  # corrupt / truncated pickle: any unpickling error
+        raise DatasetError(path, f"corrupt pickle ({type(e).__name__}: {e})") from None
+
+
+def write_pkl(path, obj) -> None:
+    """Pickle ``obj`` to ``path`` atomically (temp file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump(obj, f, protocol=4)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def read_json(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing file")
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise DatasetError(path, f"corrupt JSON ({e})") from None
+
+
+def read_lines(path) -> list[str]:
+    """Non-empty stripped lines of a text file."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing file")
+    try:
+        return [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    except UnicodeDecodeError as e:
+        raise DatasetError(path, f"not a text file ({e})") from None
+
+
+def read_meta(path) -> list[tuple[int, int, str, str | None]]:
+    """``_meta.txt`` -> [(inst_id, cls_id, model_name, synset or None)].
+
+    Real lines are ``inst_id cls_id model_name``; CAMERA lines ``inst_id cls_id synset model_id``.
+    """
+    out = []
+    for n, ln in enumerate(read_lines(path), 1):
+        parts = ln.split()
+        try:
+            if len(parts) == 3:
+                out.append((int(parts[0]), int(parts[1]), parts[2], None))
+            elif len(parts) == 4:
+                out.append((int(parts[0]), int(parts[1]), parts[3], parts[2]))
+            else:
+                raise ValueError
+        except ValueError:
+            raise DatasetError(path, f"line {n} is not 'inst_id cls_id [synset] model': {ln!r}") from None
+    ids = [o[0] for o in out]
+    if len(set(ids)) != len(ids):
+        raise DatasetError(path, "duplicate instance ids")
+    return out
+
+
+def read_extents_txt(path) -> np.ndarray:
+    """REAL275 ``<name>.txt`` (3 metric extents) or CAMERA ``bbox.txt`` (2x3: max row, min row) -> (3,) extents."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing file")
+    try:
+        vals = np.loadtxt(path, dtype=np.float64).reshape(-1)
+    except ValueError as e:
+        raise DatasetError(path, f"not numeric ({e})") from None
+    if vals.size == 3:
+        ext = np.abs(vals)
+    elif vals.size == 6:
+        ext = np.abs(vals[:3] - vals[3:])
+    else:
+        raise DatasetError(path, f"expected 3 extents or a 2x3 bbox, got {vals.size} numbers")
+    if not np.all(np.isfinite(ext)) or np.linalg.norm(ext) <= 0:
+        raise DatasetError(path, "degenerate extents")
+    return ext

@@ -1,0 +1,173 @@
+"""Per-frame labels: SPD ``_label.pkl`` read/write, NOCS gts matching, the mug_meta transform.
+
+A label is a plain dict in the SPD ``_label.pkl`` format (REFERENCE §2):
+``class_ids`` (N,) 1..6, ``instance_ids`` (N,), ``model_list`` [N], ``bboxes`` (N, 4) [y1, x1, y2, x2] (x2, y2
+exclusive), ``scales`` (N,) s, ``rotations`` (N, 3, 3), ``translations`` (N, 3) m, and optionally ``size`` (N, 3)
+unit-norm extents, ``poses`` (N, 4, 4) sRT, ``handle_visibility`` (N,).
+ivfc adds (ignored by SPD readers): ``mug_meta_applied`` (bool: mug poses are in the mug_meta frame),
+``label_source`` ('gts' | 'derived'), ``derive_rms_m`` / ``derive_inliers`` (N,), ``skipped`` [(inst_id, reason)].
+
+Mug transform (SPD ``mug_meta.pkl[name] = [shift (3,), scale]``): the re-centred model is
+p' = scale * (p + shift), so X = s R p + t = (s / scale) R p' + (t - s R shift): poses become
+t' = t - s R shift, s' = s / scale (R unchanged); :func:`apply_mug_meta` / :func:`undo_mug_meta`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ... import conventions as cv
+from .io import DatasetError, read_pkl, write_pkl
+
+REQUIRED = ("class_ids", "instance_ids", "model_list", "bboxes", "scales", "rotations", "translations")
+
+
+def read_label(path) -> dict:
+    """Read and validate an SPD ``_label.pkl``; arrays as numpy; DatasetError naming the file if malformed."""
+    lab = read_pkl(path)
+    if not isinstance(lab, dict):
+        raise DatasetError(path, f"label pkl holds a {type(lab).__name__}, expected a dict")
+    missing = [k for k in REQUIRED if k not in lab]
+    if missing:
+        raise DatasetError(path, f"label pkl lacks {', '.join(missing)}")
+    try:
+        out = dict(lab)
+        out["class_ids"] = np.asarray(lab["class_ids"], dtype=np.int64).reshape(-1)
+        n = len(out["class_ids"])
+        out["instance_ids"] = np.asarray(lab["instance_ids"], dtype=np.int64).reshape(n)
+        out["model_list"] = [str(m) for m in lab["model_list"]]
+        out["bboxes"] = np.asarray(lab["bboxes"], dtype=np.int64).reshape(n, 4)
+        out["scales"] = np.asarray(lab["scales"], dtype=np.float64).reshape(n)
+        out["rotations"] = np.asarray(lab["rotations"], dtype=np.float64).reshape(n, 3, 3)
+        out["translations"] = np.asarray(lab["translations"], dtype=np.float64).reshape(n, 3)
+        if "size" in lab:
+            out["size"] = np.asarray(lab["size"], dtype=np.float64).reshape(n, 3)
+        if "handle_visibility" in lab:
+            out["handle_visibility"] = np.asarray(lab["handle_visibility"]).astype(bool).reshape(n)
+        if len(out["model_list"]) != n:
+            raise ValueError(f"{len(out['model_list'])} models for {n} instances")
+    except (ValueError, TypeError) as e:
+        raise DatasetError(path, f"label pkl arrays malformed ({e})") from None
+    bad = [int(c) for c in out["class_ids"] if int(c) not in cv.CATEGORY_OF_ID]
+    if bad:
+        raise DatasetError(path, f"unknown class id {bad[0]} (expected 1..6)")
+    return out
+
+
+def make_label(class_ids, instance_ids, models, bboxes_yxyx, s, R, t, size=None, handle_visibility=None,
+               **extra) -> dict:
+    """Assemble an SPD-format label dict (with ``poses`` = sRT) from per-instance lists; ``extra`` keys kept."""
+    n = len(class_ids)
+    s = np.asarray(s, dtype=np.float64).reshape(n)
+    R = np.asarray(R, dtype=np.float64).reshape(n, 3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(n, 3)
+    lab = {
+        "class_ids": np.asarray(class_ids, dtype=np.int64).reshape(n),
+        "instance_ids": np.asarray(instance_ids, dtype=np.int64).reshape(n),
+        "model_list": [str(m) for m in models],
+        "bboxes": np.asarray(bboxes_yxyx, dtype=np.int64).reshape(n, 4),
+        "scales": s,
+        "rotations": R,
+        "translations": t,
+        "poses": np.stack([cv.sRT_matrix(s[i], R[i], t[i]) for i in range(n)]) if n else np.zeros((0, 4, 4)),
+    }
+    if size is not None:
+        lab["size"] = np.asarray(size, dtype=np.float64).reshape(n, 3)
+    if handle_visibility is not None:
+        lab["handle_visibility"] = np.asarray(handle_visibility, dtype=bool).reshape(n)
+    lab.update(extra)
+    return lab
+
+
+def write_label(path, lab: dict) -> None:
+    """Write a label dict atomically (SPD ``_label.pkl`` format)."""
+    write_pkl(path, lab)
+
+
+# ------------------------------------------------------------------------------------------------ NOCS gts
+def read_gts(path) -> dict:
+    """Read a NOCS gts pkl -> dict with ``class_ids`` (M,), ``bboxes`` (M, 4) [y1,x1,y2,x2], ``RTs`` (M, 4, 4),
+    ``handle_visibility`` (M,) bool."""
+    g = read_pkl(path)
+    if not isinstance(g, dict) or "gt_RTs" not in g or "gt_class_ids" not in g:
+        raise DatasetError(path, "gts pkl lacks gt_RTs / gt_class_ids")
+    try:
+        cls = np.asarray(g["gt_class_ids"], dtype=np.int64).reshape(-1)
+        m = len(cls)
+        RTs = np.asarray(g["gt_RTs"], dtype=np.float64).reshape(m, 4, 4)
+        boxes = np.asarray(g.get("gt_bboxes", np.full((m, 4), -1)), dtype=np.int64).reshape(m, 4)
+        hv = np.asarray(g.get("handle_visibility", g.get("gt_handle_visibility", np.ones(m))), dtype=bool).reshape(m)
+    except (ValueError, TypeError) as e:
+        raise DatasetError(path, f"gts arrays malformed ({e})") from None
+    return {"class_ids": cls, "bboxes": boxes, "RTs": RTs, "handle_visibility": hv}
+
+
+def _iou(a, b) -> float:
+    """IoU of two [y1, x1, y2, x2] boxes (exclusive ends)."""
+    y1, x1 = max(a[0], b[0]), max(a[1], b[1])
+    y2, x2 = min(a[2], b[2]), min(a[3], b[3])
+    inter = max(0, y2 - y1) * max(0, x2 - x1)
+    area = lambda r: max(0, r[2] - r[0]) * max(0, r[3] - r[1])  # noqa: E731
+    union = area(a) + area(b) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def match_gts(class_ids, bboxes_yxyx, gts: dict, *, max_l1: int = 5, min_iou: float = 0.5) -> list[int]:
+    """Match mask instances to gts entries; list (N,) of gts indices, -1 where unmatched.
+
+    As SPD: same class and box L1 distance <= ``max_l1`` px (first such entry, each used once); an instance
+    left unmatched then takes the unused same-class entry of highest box IoU if >= ``min_iou``.
+    """
+    used: set[int] = set()
+    out = [-1] * len(class_ids)
+    for i, (c, b) in enumerate(zip(class_ids, bboxes_yxyx)):
+        for j, (gc, gb) in enumerate(zip(gts["class_ids"], gts["bboxes"])):
+            if j not in used and gc == c and np.abs(np.asarray(b) - gb).sum() <= max_l1:
+                out[i] = j
+                used.add(j)
+                break
+    for i, (c, b) in enumerate(zip(class_ids, bboxes_yxyx)):
+        if out[i] >= 0:
+            continue
+        cands = [(_iou(b, gb), j) for j, (gc, gb) in enumerate(zip(gts["class_ids"], gts["bboxes"]))
+                 if j not in used and gc == c]
+        if cands:
+            iou, j = max(cands)
+            if iou >= min_iou:
+                out[i] = j
+                used.add(j)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ mugs
+def read_mug_meta(path) -> dict[str, tuple[np.ndarray, float]]:
+    """SPD ``mug_meta.pkl`` -> {model name: (shift (3,), scale)}."""
+    raw = read_pkl(path)
+    if not isinstance(raw, dict):
+        raise DatasetError(path, "mug_meta pkl must hold a dict {model: [shift, scale]}")
+    out = {}
+    try:
+        for k, v in raw.items():
+            out[str(k)] = (np.asarray(v[0], dtype=np.float64).reshape(3), float(v[1]))
+    except (ValueError, TypeError, IndexError) as e:
+        raise DatasetError(path, f"mug_meta entry malformed ({e})") from None
+    return out
+
+
+def apply_mug_meta(s, R, t, shift, scale) -> tuple[float, np.ndarray, np.ndarray]:
+    """Pose of the original model -> pose of the mug_meta model p' = scale (p + shift): (s/scale, R, t - s R shift)."""
+    R = np.asarray(R, dtype=np.float64)
+    return float(s) / scale, R, np.asarray(t, dtype=np.float64) - float(s) * R @ np.asarray(shift)
+
+
+def undo_mug_meta(s, R, t, shift, scale) -> tuple[float, np.ndarray, np.ndarray]:
+    """Inverse of :func:`apply_mug_meta`."""
+    R = np.asarray(R, dtype=np.float64)
+    s0 = float(s) * scale
+    return s0, R, np.asarray(t, dtype=np.float64) + s0 * R @ np.asarray(shift)
+
+
+def label_path_in_cache(cache_dir, rel_split_dir: str, frame: str) -> Path:
+    """Cache location of a frame's derived label, mirroring the dataset tree: cache/<Real/train>/<frame>_label.pkl."""
+    return Path(cache_dir) / rel_split_dir / f"{frame}_label.pkl"

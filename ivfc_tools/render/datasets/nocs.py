@@ -1,0 +1,348 @@
+"""REAL275 (``Real/``) and CAMERA25 (``CAMERA/``) readers: one layout logic, two small specs.
+
+Root layout (REFERENCE §2)::
+
+    <root>/Real/{train,test}/scene_N/%04d_{color,depth,mask,coord}.png, %04d_meta.txt[, %04d_label.pkl]
+    <root>/CAMERA/{train,val}/%05d/%04d_*
+    <root>/obj_models/{real_train,real_test}/<name>.obj (+ <name>.txt metric extents)
+    <root>/obj_models/{train,val}/<synset>/<id>/model.obj (+ bbox.txt)
+    <root>/gts/{real_test,val}/results_{real_test,val}_<scene>_<id>.pkl
+
+Labels per frame, first source found: the frame's SPD ``_label.pkl``; NOCS gts (test/val), matched to the
+mask instances; a cached label under ``cache_dir`` (same tree, e.g. ``cache/Real/train/scene_1/0000_label.pkl``);
+derivation from ``_coord.png`` + depth (``derive=True``; written to the cache when one is given).
+The dataset directory is never written to.
+
+Filters (as SPD), each recorded in ``Dataset.skipped``: a frame with any instance box wider than 600 or
+higher than 440 px is dropped; an instance with < 64 mask pixels of valid depth is dropped; an annotated
+instance absent from the mask is dropped (not visible).
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ... import conventions as cv
+from . import derive as dv
+from . import labels as lb
+from .base import Dataset, Frame, Instance
+from .io import DatasetError, read_color, read_coord, read_depth, read_extents_txt, read_mask, read_meta
+
+MAX_BOX_W, MAX_BOX_H = 600, 440
+"""SPD drops an image if any instance box is larger (pixels)."""
+MIN_DEPTH_PIXELS = 64
+"""SPD drops an instance with fewer mask pixels of valid depth."""
+
+
+@dataclass(frozen=True)
+class NocsSpec:
+    """What differs between REAL275 and CAMERA25."""
+
+    name: str
+    subdir: str  # folder under root
+    splits: tuple[str, ...]
+    gts: dict[str, str]  # split -> gts data name (gts/<data>/results_<data>_<scene>_<id>.pkl)
+    K: np.ndarray
+    scene_glob: str  # scene folders under the split
+    model_kind: str  # 'real' | 'camera'
+    model_dirs: dict[str, str] = field(default_factory=dict)  # split -> obj_models/<dir>
+
+    def model_files(self, root: Path, split: str, synset: str | None, model: str) -> tuple[Path, Path]:
+        """(model path, extents file) of a model of this split."""
+        base = root / "obj_models" / self.model_dirs[split]
+        if self.model_kind == "real":
+            return base / f"{model}.obj", base / f"{model}.txt"
+        d = base / str(synset) / model
+        return d / "model.obj", d / "bbox.txt"
+
+
+SPECS: dict[str, NocsSpec] = {
+    "real275": NocsSpec("real275", "Real", ("train", "test"), {"test": "real_test"}, cv.REAL275_K, "scene_*",
+                        "real", {"train": "real_train", "test": "real_test"}),
+    "camera25": NocsSpec("camera25", "CAMERA", ("train", "val"), {"val": "val"}, cv.CAMERA25_K, "[0-9]*",
+                         "camera", {"train": "train", "val": "val"}),
+}
+
+
+def _natural(s: str):
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)]
+
+
+class NocsDataset(Dataset):
+    """A split of REAL275 or CAMERA25 (or synth data in those layouts).
+
+    cache_dir: where derived labels are read/written (mirrors the dataset tree); derive: derive poses for
+    frames without label pkl / gts; mug_meta: {model: (shift, scale)} to output mug poses in SPD's mug frame
+    (None: every pose maps the model file's own NOCS frame, the frame of ``_coord.png``);
+    labels_in_mug_frame: whether label pkls without an ``mug_meta_applied`` key hold mug poses already in
+    the mug_meta frame (True for the SPD release, whose preprocessing applied mug_meta).
+    """
+
+    def __init__(self, spec: NocsSpec, root, split: str, *, cache_dir=None, derive: bool = False,
+                 mug_meta: dict | None = None, labels_in_mug_frame: bool = False, seed: int = 0):
+        if split not in spec.splits:
+            raise DatasetError(Path(root) / spec.subdir, f"unknown {spec.name} split {split!r} "
+                               f"(expected {', '.join(spec.splits)})")
+        super().__init__(root, split)
+        self.spec = spec
+        self.name = spec.name
+        self.split_dir = self.root / spec.subdir / split
+        self.rel_split = f"{spec.subdir}/{split}"
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.derive = derive
+        self.mug_meta = mug_meta
+        self.labels_in_mug_frame = labels_in_mug_frame
+        self.seed = seed
+        self._extents: dict[Path, np.ndarray] = {}
+        if not self.split_dir.is_dir():
+            raise DatasetError(self.split_dir, "missing folder")
+        if self.cache_dir is not None and self.cache_dir.resolve() == self.root.resolve():
+            raise DatasetError(self.cache_dir, "cache_dir must not be the dataset directory")
+
+    # ------------------------------------------------------------------ listing
+    def _list(self):
+        names = []
+        for scene in self.split_dir.glob(self.spec.scene_glob):
+            if scene.is_dir():
+                for c in scene.glob("*_color.png"):
+                    names.append(f"{scene.name}/{c.name[: -len('_color.png')]}")
+        return sorted(names, key=_natural)
+
+    def paths(self, name: str) -> dict[str, Path]:
+        b = self.split_dir / name
+        return {k: Path(f"{b}_{k}.{ext}") for k, ext in
+                (("color", "png"), ("depth", "png"), ("mask", "png"), ("coord", "png"), ("meta", "txt"),
+                 ("label", "pkl"))}
+
+    def gts_path(self, name: str) -> Path | None:
+        data = self.spec.gts.get(self.split)
+        if data is None:
+            return None
+        return self.root / "gts" / data / f"results_{data}_{name.replace('/', '_')}.pkl"
+
+    def cache_path(self, name: str) -> Path | None:
+        return None if self.cache_dir is None else lb.label_path_in_cache(self.cache_dir, self.rel_split, name)
+
+    # ------------------------------------------------------------------ loading
+    def _load(self, name: str) -> Frame | None:
+        P = self.paths(name)
+        meta = {m[0]: m for m in read_meta(P["meta"])}
+        for inst, cls, model, synset in meta.values():
+            if cls != 0 and cls not in cv.CATEGORY_OF_ID:
+                raise DatasetError(P["meta"], f"instance {inst}: unknown category id {cls}")
+            if synset is not None and cls != 0:
+                if synset not in cv.CATEGORY_OF_SYNSET:
+                    raise DatasetError(P["meta"], f"instance {inst}: unknown category synset {synset}")
+                if cv.CLASS_IDS[cv.CATEGORY_OF_SYNSET[synset]] != cls:
+                    raise DatasetError(P["meta"], f"instance {inst}: synset {synset} is not class {cls}")
+        color = read_color(P["color"])
+        depth = read_depth(P["depth"])
+        ids = read_mask(P["mask"])
+        h, w = color.shape[:2]
+        for k, a in (("depth", depth), ("mask", ids)):
+            if a.shape != (h, w):
+                raise DatasetError(P[k], f"shape {a.shape} differs from the colour image {(h, w)}")
+        present = set(np.unique(ids).tolist()) - {cv.MASK_BACKGROUND}
+        unknown = sorted(present - set(meta))
+        if unknown:
+            raise DatasetError(P["mask"], f"mask ids {unknown} absent from {P['meta'].name}")
+
+        lab, source = self._labels(name, P, meta, ids, depth)
+        if lab is None:
+            return None
+        for inst_id, reason, kind in lab.get("skipped", []):
+            self._skip(f"{P['mask']}#{inst_id}", reason, kind)
+        mug_framed = bool(lab.get("mug_meta_applied", self.labels_in_mug_frame if source == "label" else False))
+        instances = []
+        for i in range(len(lab["class_ids"])):
+            inst = self._instance(name, P, meta, lab, i, ids, depth, mug_framed)
+            if inst is not None:
+                instances.append(inst)
+        for inst in instances:
+            x1, y1, x2, y2 = inst.bbox_xyxy
+            if x2 - x1 > MAX_BOX_W or y2 - y1 > MAX_BOX_H:
+                self._skip(P["color"], f"instance {inst.instance_id} box {x2 - x1}x{y2 - y1} exceeds "
+                           f"{MAX_BOX_W}x{MAX_BOX_H}: image dropped (SPD filter)", "filter")
+                return None
+        return Frame(dataset=self.name, split=self.split, frame=name, color_path=P["color"], depth_path=P["depth"],
+                     mask_path=P["mask"], K=self.spec.K.copy(), width=w, height=h, instances=instances,
+                     coord_path=P["coord"] if P["coord"].is_file() else None, label_source=source)
+
+    def _labels(self, name, P, meta, ids, depth) -> tuple[dict | None, str]:
+        """The frame's label dict and its source, following the source order of the module docstring."""
+        if P["label"].is_file():
+            return lb.read_label(P["label"]), "label"
+        gp = self.gts_path(name)
+        if gp is not None:
+            if not gp.is_file():
+                raise DatasetError(gp, "missing gts file (and no _label.pkl)")
+            return self._from_gts(P, meta, ids, lb.read_gts(gp)), "gts"
+        cp = self.cache_path(name)
+        if cp is not None and cp.is_file():
+            return lb.read_label(cp), "cache"
+        if self.derive:
+            lab = self.derive_label(name, P, meta, ids, depth)
+            if cp is not None:
+                lb.write_label(cp, lab)
+            return lab, "derived"
+        self._skip(self.split_dir / name, "no _label.pkl, no gts, no cached label and derive is off "
+                   "(run `ivfc datasets labels --derive`)", "unlabelled")
+        return None, ""
+
+    def _visible(self, meta, ids) -> list[int]:
+        """Annotated (class != 0) instance ids of the meta present in the mask, sorted."""
+        present = set(np.unique(ids).tolist())
+        return [i for i in sorted(meta) if meta[i][1] != 0 and i in present]
+
+    def _from_gts(self, P, meta, ids, gts) -> dict:
+        vis = self._visible(meta, ids)
+        cls = [meta[i][1] for i in vis]
+        boxes = [cv.bbox_xyxy_to_yxyx(cv.mask_bbox_xyxy(ids == i)) for i in vis]
+        match = lb.match_gts(cls, boxes, gts)
+        keep, skipped = [], []
+        for k, j in enumerate(match):
+            if j < 0:
+                skipped.append((vis[k], f"no matching gts entry (class {cls[k]}, box {boxes[k]})", "error"))
+            else:
+                keep.append(k)
+        s, R, t = zip(*[cv.split_sRT(gts["RTs"][match[k]]) for k in keep]) if keep else ((), (), ())
+        return lb.make_label([cls[k] for k in keep], [vis[k] for k in keep], [meta[vis[k]][2] for k in keep],
+                             [boxes[k] for k in keep], s, R, t,
+                             handle_visibility=[gts["handle_visibility"][match[k]] for k in keep],
+                             label_source="gts", mug_meta_applied=False, skipped=skipped)
+
+    def derive_label(self, name, P, meta, ids, depth) -> dict:
+        """Derive the poses of all visible annotated instances (label dict in SPD format, raw or mug frame)."""
+        coord = read_coord(P["coord"])
+        if coord.shape[:2] != ids.shape:
+            raise DatasetError(P["coord"], f"shape {coord.shape[:2]} differs from the mask {ids.shape}")
+        rows, skipped = [], []
+        for i in self._visible(meta, ids):
+            al, why = dv.derive_instance(coord, depth, ids, i, self.spec.K, min_points=MIN_DEPTH_PIXELS,
+                                         seed=self.seed + i)
+            if al is None:
+                skipped.append((i, why, "filter"))
+                continue
+            cls, model, synset = meta[i][1], meta[i][2], meta[i][3]
+            s, R, t = al.s, al.R, al.t
+            if self.mug_meta is not None and cls == cv.CLASS_IDS["mug"]:
+                if model not in self.mug_meta:
+                    skipped.append((i, f"mug {model} not in mug_meta", "error"))
+                    continue
+                s, R, t = lb.apply_mug_meta(s, R, t, *self.mug_meta[model])
+            box = cv.bbox_xyxy_to_yxyx(cv.mask_bbox_xyxy(ids == i))
+            rows.append((cls, i, model, box, s, R, t, al.rms_m, al.inlier_fraction))
+        cols = list(zip(*rows)) if rows else [()] * 9
+        return lb.make_label(cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6],
+                             handle_visibility=[True] * len(rows), label_source="derived",
+                             mug_meta_applied=self.mug_meta is not None, derive_rms_m=np.asarray(cols[7]),
+                             derive_inliers=np.asarray(cols[8]), skipped=skipped)
+
+    def _size(self, extents_path: Path) -> np.ndarray:
+        if extents_path not in self._extents:
+            e = read_extents_txt(extents_path)
+            self._extents[extents_path] = e / np.linalg.norm(e)
+        return self._extents[extents_path]
+
+    def _instance(self, name, P, meta, lab, i, ids, depth, mug_framed) -> Instance | None:
+        inst_id = int(lab["instance_ids"][i])
+        where = f"{P['mask']}#{inst_id}"
+        cls = int(lab["class_ids"][i])
+        if inst_id not in meta:
+            self._skip(where, f"label instance {inst_id} absent from {P['meta'].name}")
+            return None
+        if meta[inst_id][1] != cls:
+            self._skip(where, f"label class {cls} != {P['meta'].name} class {meta[inst_id][1]}")
+            return None
+        sel = ids == inst_id
+        box = cv.mask_bbox_xyxy(sel)
+        if box is None:
+            self._skip(where, "annotated instance not visible in the mask", "filter")
+            return None
+        n_valid = int((sel & (depth > 0)).sum())
+        if n_valid < MIN_DEPTH_PIXELS:
+            self._skip(where, f"{n_valid} pixels with valid depth (< {MIN_DEPTH_PIXELS}, SPD filter)", "filter")
+            return None
+        model, synset = meta[inst_id][2], meta[inst_id][3]
+        mpath, epath = self.spec.model_files(self.root, self.split, synset, model)
+        if not mpath.is_file():
+            self._skip(where, f"model file {mpath} missing")
+            return None
+        try:
+            size = lab["size"][i] if "size" in lab else self._size(epath)
+        except DatasetError as e:
+            self._skip(e.path, f"{e.problem} (model of instance {inst_id} in {P['meta']})")
+            return None
+        s, R, t = float(lab["scales"][i]), lab["rotations"][i], lab["translations"][i]
+        if not (np.isfinite(s) and s > 0 and abs(np.linalg.det(R) - 1) < 1e-3):
+            self._skip(where, f"invalid pose in label (s={s:.4g}, det R={np.linalg.det(R):.4g})")
+            return None
+        shift = mscale = None
+        if cls == cv.CLASS_IDS["mug"] and (mug_framed or self.mug_meta is not None):
+            if self.mug_meta is None:
+                self._skip(where, "label holds mug poses in the mug_meta frame: pass mug_meta to read it")
+                return None
+            if model not in self.mug_meta:
+                self._skip(where, f"mug {model} not in mug_meta")
+                return None
+            shift, mscale = self.mug_meta[model]
+            if not mug_framed:
+                s, R, t = lb.apply_mug_meta(s, R, t, shift, mscale)
+        hv = bool(lab["handle_visibility"][i]) if "handle_visibility" in lab else True
+        return Instance(index=i, instance_id=inst_id, class_id=cls, category=cv.category_of(cls), model=model,
+                        model_path=mpath, model_kind=self.spec.model_kind, R=np.asarray(R, np.float64),
+                        t=np.asarray(t, np.float64).reshape(3), s=s, size=np.asarray(size, np.float64),
+                        bbox_xyxy=box, handle_visible=hv, mug_shift=shift, mug_scale=mscale,
+                        visible_pixels=n_valid)
+
+
+def cache_labels(ds: NocsDataset, *, progress: bool = True) -> dict[str, int]:
+    """Write every frame's label (gts-matched, or derived when ``ds.derive``) to ``ds.cache_dir``; resumable.
+
+    Frames with an SPD ``_label.pkl`` in the dataset, or an existing cache file, are not redone. Broken frames
+    are recorded in ``ds.skipped`` and counted as 'failed'. Returns counts by outcome.
+    """
+    from tqdm import tqdm
+
+    if ds.cache_dir is None:
+        raise DatasetError(ds.split_dir, "cache_labels needs a cache_dir")
+    ds.skipped = []
+    counts = {"written": 0, "resumed": 0, "has_label_pkl": 0, "unlabelled": 0, "failed": 0}
+    for name in tqdm(ds.list_frames(), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress):
+        P = ds.paths(name)
+        cp = ds.cache_path(name)
+        if P["label"].is_file():
+            counts["has_label_pkl"] += 1
+            continue
+        if cp.is_file():
+            counts["resumed"] += 1
+            continue
+        try:
+            meta = {m[0]: m for m in read_meta(P["meta"])}
+            ids = read_mask(P["mask"])
+            depth = read_depth(P["depth"])
+            present = set(np.unique(ids).tolist()) - {cv.MASK_BACKGROUND}
+            unknown = sorted(present - set(meta))
+            if unknown:
+                raise DatasetError(P["mask"], f"mask ids {unknown} absent from {P['meta'].name}")
+            gp = ds.gts_path(name)
+            if gp is not None and gp.is_file():
+                lab = ds._from_gts(P, meta, ids, lb.read_gts(gp))
+            elif ds.derive:
+                lab = ds.derive_label(name, P, meta, ids, depth)
+            else:
+                ds._skip(ds.split_dir / name, "no gts and derive is off", "unlabelled")
+                counts["unlabelled"] += 1
+                continue
+        except DatasetError as e:
+            ds._skip(e.path, e.problem, "error")
+            counts["failed"] += 1
+            continue
+        for inst_id, reason, kind in lab.get("skipped", []):
+            ds._skip(f"{P['mask']}#{inst_id}", reason, kind)
+        lb.write_label(cp, lab)
+        counts["written"] += 1
+    return counts

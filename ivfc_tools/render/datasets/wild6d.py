@@ -1,0 +1,158 @@
+"""Wild6D test-set reader (REFERENCE §2).
+
+Layout::
+
+    <root>/test_set/test_list_<cat>.txt         lines .../test_set/<cat>/<seq>/<obj>/rgbd/<n>.jpg
+    <root>/test_set/<cat>/<seq>/<obj>/metadata  JSON, 'K' 9 floats column-major (conventions.wild6d_K)
+    <root>/test_set/<cat>/<seq>/<obj>/images/<n>.jpg, <n>-mask.png (0/255), <n>-depth.png (uint16 mm)
+    <root>/test_set/pkl_annotations/<cat>/<cat>-<seq>-<obj>.pkl  {'annotations': [.. per frame index ..]}
+        annotations[int(n)] = {'name', 'class_id', 'rotation' (3, 3), 'translation' (3,) m, 'size' (3,) m}
+
+Frames are portrait 480 wide x 640 high; one object per frame (mask id 1 after ``io.read_mask(.., 'binary')``);
+handle always visible; no can; no CAD models (``model_path`` None, ``model_kind`` 'none').
+Scale: s = ‖size‖, NOCS size = size / s.
+
+Rotation determinant: annotations with det(R) = -1 are repaired by negating R's third column,
+R' = R diag(1, 1, -1), i.e. mirroring the object about its NOCS z = 0 plane. z is chosen because every
+Wild6D category is (nearly) mirror-symmetric about z = 0 in the NOCS frame (y up and the mug handle / laptop
+hinge / camera lens along x stay where they are), the NOCS bbox is symmetric in every axis (3D IoU is
+unchanged) and the y axis used for symmetric classes is untouched. Each repair is listed in
+``Dataset.fixed`` (kind 'fixed'). The SPD 600x440 box filter is not applied (it is for landscape frames).
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ... import conventions as cv
+from .base import Dataset, Frame, Instance
+from .io import DatasetError, read_color, read_depth, read_json, read_lines, read_mask, read_pkl
+from .nocs import MIN_DEPTH_PIXELS
+
+MIRROR_Z = np.diag([1.0, 1.0, -1.0])
+
+
+def _natural(s: str):
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)]
+
+
+class Wild6DDataset(Dataset):
+    """The Wild6D test split; ``categories`` restricts the test lists read (default: all of Wild6D's five).
+
+    mug_meta: {model: (shift, scale)} is not applicable (no models); Wild6D poses are used as annotated.
+    """
+
+    name = "wild6d"
+
+    def __init__(self, root, split: str = "test", *, categories=None, **_ignored):
+        if split != "test":
+            raise DatasetError(Path(root) / "test_set", f"unknown wild6d split {split!r} (expected test)")
+        super().__init__(root, split)
+        self.test_dir = self.root / "test_set"
+        if not self.test_dir.is_dir():
+            raise DatasetError(self.test_dir, "missing folder")
+        self.categories = tuple(categories) if categories else cv.WILD6D_CATEGORIES
+        for c in self.categories:
+            if c not in cv.WILD6D_CATEGORIES:
+                raise DatasetError(self.test_dir, f"unknown Wild6D category {c!r}")
+        self._ann: dict[Path, list] = {}
+        self._K: dict[Path, np.ndarray] = {}
+
+    def _list(self):
+        names, found = [], False
+        for cat in self.categories:
+            lst = self.test_dir / f"test_list_{cat}.txt"
+            if not lst.is_file():
+                continue
+            found = True
+            for ln in read_lines(lst):
+                parts = ln.replace("\\", "/").split("/")
+                if len(parts) < 5 or parts[-5] != cat or parts[-2] not in ("rgbd", "images"):
+                    raise DatasetError(lst, f"line is not .../{cat}/<seq>/<obj>/rgbd/<n>.jpg: {ln!r}")
+                n = parts[-1].rsplit(".", 1)[0]
+                names.append(f"{cat}/{parts[-4]}/{parts[-3]}/{n}")
+        if not found:
+            raise DatasetError(self.test_dir, "no test_list_<category>.txt file")
+        return sorted(dict.fromkeys(names), key=_natural)
+
+    def paths(self, name: str) -> dict[str, Path]:
+        cat, seq, obj, n = name.split("/")
+        video = self.test_dir / cat / seq / obj
+        img = video / "images"
+        return {"color": img / f"{n}.jpg", "mask": img / f"{n}-mask.png", "depth": img / f"{n}-depth.png",
+                "metadata": video / "metadata",
+                "annotation": self.test_dir / "pkl_annotations" / cat / f"{cat}-{seq}-{obj}.pkl"}
+
+    def _annotations(self, path: Path) -> list:
+        if path not in self._ann:
+            a = read_pkl(path)
+            if not isinstance(a, dict) or "annotations" not in a:
+                raise DatasetError(path, "annotation pkl lacks 'annotations'")
+            self._ann[path] = a["annotations"]
+        return self._ann[path]
+
+    def _intrinsics(self, path: Path) -> np.ndarray:
+        if path not in self._K:
+            meta = read_json(path)
+            try:
+                self._K[path] = cv.wild6d_K(meta["K"])
+            except (KeyError, ValueError, TypeError) as e:
+                raise DatasetError(path, f"metadata lacks a 9-float 'K' ({e})") from None
+        return self._K[path]
+
+    def _load(self, name: str) -> Frame | None:
+        cat, seq, obj, n = name.split("/")
+        P = self.paths(name)
+        K = self._intrinsics(P["metadata"])
+        anns = self._annotations(P["annotation"])
+        idx = int(n)
+        try:
+            a = anns[idx]
+        except (IndexError, KeyError):
+            raise DatasetError(P["annotation"], f"no annotation for frame {idx}") from None
+        try:
+            R = np.asarray(a["rotation"], dtype=np.float64).reshape(3, 3)
+            t = np.asarray(a["translation"], dtype=np.float64).reshape(3)
+            size_m = np.asarray(a["size"], dtype=np.float64).reshape(3)
+            cls = int(a.get("class_id", cv.CLASS_IDS[cat]))
+        except (KeyError, ValueError, TypeError) as e:
+            raise DatasetError(P["annotation"], f"frame {idx}: malformed annotation ({e})") from None
+        if cls not in cv.CATEGORY_OF_ID or cv.category_of(cls) != cat:
+            raise DatasetError(P["annotation"], f"frame {idx}: class id {cls} is not category {cat}")
+        color = read_color(P["color"])
+        ids = read_mask(P["mask"], "binary")
+        depth = read_depth(P["depth"])
+        h, w = color.shape[:2]
+        for k, arr in (("mask", ids), ("depth", depth)):
+            if arr.shape != (h, w):
+                raise DatasetError(P[k], f"shape {arr.shape} differs from the colour image {(h, w)}")
+        d = np.linalg.det(R)
+        if abs(abs(d) - 1) > 1e-3:
+            raise DatasetError(P["annotation"], f"frame {idx}: rotation is not orthonormal (det {d:.4g})")
+        if d < 0:
+            R = R @ MIRROR_Z
+            self._skip(P["annotation"], f"frame {idx}: det(rotation) = -1, fixed by R diag(1,1,-1)", "fixed")
+        s = float(np.linalg.norm(size_m))
+        where = f"{P['mask']}#1"
+        sel = ids == 1
+        box = cv.mask_bbox_xyxy(sel)
+        instances = []
+        if box is None:
+            self._skip(where, "object not visible in the mask", "filter")
+        else:
+            n_valid = int((sel & (depth > 0)).sum())
+            if n_valid < MIN_DEPTH_PIXELS:
+                self._skip(where, f"{n_valid} pixels with valid depth (< {MIN_DEPTH_PIXELS}, SPD filter)", "filter")
+            else:
+                instances.append(Instance(index=0, instance_id=1, class_id=cls, category=cat,
+                                          model=str(a.get("name", name)), model_path=None, model_kind="none",
+                                          R=R, t=t, s=s, size=size_m / s, bbox_xyxy=box, handle_visible=True,
+                                          visible_pixels=n_valid))
+        return Frame(dataset=self.name, split=self.split, frame=name, color_path=P["color"], depth_path=P["depth"],
+                     mask_path=P["mask"], K=K.copy(), width=w, height=h, instances=instances, mask_kind="binary",
+                     label_source="annotation")
+
+
+__all__ = ["Wild6DDataset", "MIRROR_Z"]
