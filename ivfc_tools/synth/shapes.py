@@ -284,7 +284,7 @@ def _bottle(rng: np.random.Generator):
         cap_r, cap_h, punt, s_w, taper = rn * u(1.05, 1.2), u(1.5, 2.3), u(0.0, 0.4), u(0.0, 0.4), u(-0.05, 0.05)
     elif kind == "sauce":
         R, body_h, sh_h, rn, neck_h = u(2.4, 3.6), u(8, 13), u(2, 4.5), u(0.8, 1.3), u(0.8, 3.5)
-        cap_r, cap_h, punt, s_w, taper = rn * u(1.2, 1.8), u(1.8, 3.2), u(0.0, 0.3), u(0.2, 0.8), u(-0.25, 0.15)
+        cap_r, cap_h, punt, s_w, taper = rn * u(1.2, 1.8), u(1.8, 3.2), u(0.0, 0.3), u(0.2, 0.8), u(-0.15, 0.10)
     elif kind == "jar":
         R, body_h, sh_h, rn, neck_h = u(3.5, 5.0), u(5, 10), u(0.8, 2.0), 0.0, u(0.3, 1.0)
         rn = R * u(0.7, 0.9)
@@ -390,13 +390,15 @@ def _mug(rng: np.random.Generator):
     fil = u(0.2, 0.6)
     P = _Profile(0.0, 0.25)
     P.to(Rb * 0.8, 0.25).to(Rb * 0.85, 0.0).to(Rb - fil, 0.0).arc(Rb - fil, fil, fil, -np.pi / 2, 0.0, 3)
-    t = np.linspace(0, 1, 10)[1:]
-    P.to(Rb + (R - Rb) * t, fil + t * (H - fil))
+    bulge = u(-0.04, 0.08) if rng.uniform() < 0.5 else 0.0  # barrel-shaped (+) or waisted (-) wall
+    r_at = lambda y: Rb + (R - Rb) * y / H + R * bulge * np.sin(np.pi * y / H)  # noqa: E731  outer radius
+    t = np.linspace(0, 1, 12)[1:]
+    P.to(r_at(fil + t * (H - fil)), fil + t * (H - fil))
     P.arc(R - w / 2, H, w / 2, 0.0, np.pi, 5)
-    ti = np.linspace(1, 0, 9)[1:]
+    ti = np.linspace(1, 0, 11)[1:]
     fil_i = min(fil + 0.3, 0.5 * (Rb - w))
     yi = base_t + fil_i + ti * (H - base_t - fil_i)
-    P.to(Rb + (R - Rb) * (yi / H) - w, yi)
+    P.to(r_at(yi) - w, yi)
     P.arc(Rb - w - fil_i, base_t + fil_i, fil_i, 0.0, -np.pi / 2, 3).to(0.0, base_t)
     body = P.lathe()
 
@@ -409,7 +411,6 @@ def _mug(rng: np.random.Generator):
     half_w = half_t * u(1.0, 2.2)    # width along z
     sq = u(2.0, 4.0)                 # 2 = elliptic, larger = squarer
     drop = u(-0.25, 0.25)            # asymmetry: lower lobe more/less out
-    r_at = lambda y: Rb + (R - Rb) * y / H  # noqa: E731
     x0 = r_at(y_mid) - w / 2
     a = np.linspace(np.pi / 2, -np.pi / 2, 28)
     ca, sa = np.cos(a), np.sin(a)
@@ -422,7 +423,7 @@ def _mug(rng: np.random.Generator):
     # short straight stubs into the wall
     path = np.concatenate([[[hx[0] - 0.01, hy[0]]], np.stack([hx, hy], 1)[1:-1], [[hx[-1] - 0.01, hy[-1]]]])
     handle = _sweep_tube(path, half_w, half_t, 16, label=1)
-    params = dict(radius=R, height=H, taper=taper, wall=w, base=base_t, handle_span=span, handle_mid=y_mid,
+    params = dict(radius=R, height=H, taper=taper, bulge=bulge, wall=w, base=base_t, handle_span=span, handle_mid=y_mid,
                   handle_reach=reach, handle_thickness=2 * half_t, handle_width=2 * half_w, handle_square=sq,
                   handle_drop=drop)
     return [body, handle], params
@@ -440,7 +441,11 @@ def _laptop(rng: np.random.Generator):
     base = _rounded_box([D / 2, tb / 2, W / 2], min(bev, tb * 0.45), 3, 0).transformed(t=(0.0, tb / 2, 0.0))
     hinge = np.array([-D / 2 + ts * 0.5, tb])
     scr = _rounded_box([Ls / 2, ts / 2, W / 2 * 0.995], min(bev, ts * 0.45), 3, 1)
-    scr = scr.transformed(t=(Ls / 2, ts / 2, 0.0)).transformed(_rot_z(ang), (hinge[0], hinge[1], 0.0))
+    bezel = u(0.5, 1.5)
+    panel = _plain_box([Ls / 2 - bezel, 0.04, W / 2 - bezel], [Ls / 2 + bezel * 0.3, 0.0, 0.0], 1)
+    to_open = lambda p: p.transformed(_rot_z(ang), (hinge[0], hinge[1], 0.0))  # noqa: E731
+    scr = to_open(scr.transformed(t=(Ls / 2, ts / 2, 0.0)))
+    panel = to_open(panel)
     # keyboard: a grid of keys in the rear half of the base
     rows, cols = int(rng.integers(5, 7)), int(rng.integers(13, 16))
     kb_x0, kb_x1 = -D / 2 + D * u(0.07, 0.12), -D / 2 + D * u(0.45, 0.52)
@@ -460,8 +465,8 @@ def _laptop(rng: np.random.Generator):
     tp_d = (D / 2 - kb_x1) * u(0.55, 0.75)
     tp = _plain_box([tp_d / 2, 0.06, tp_w / 2], [kb_x1 + (D / 2 - kb_x1) / 2, tb, 0.0], 0)
     params = dict(width=W, depth=D, base_thickness=tb, screen_thickness=ts, screen_length=Ls,
-                  open_angle_deg=float(np.rad2deg(ang)), bevel=bev, key_rows=rows, key_cols=cols)
-    return [base, scr, tp] + keys, params
+                  open_angle_deg=float(np.rad2deg(ang)), bevel=bev, bezel=bezel, key_rows=rows, key_cols=cols)
+    return [base, scr, panel, tp] + keys, params
 
 
 def _camera(rng: np.random.Generator):
@@ -474,7 +479,7 @@ def _camera(rng: np.random.Generator):
         W, Hh, Dd = u(11.0, 13.5), u(6.5, 8.5), u(3.5, 5.0)
         lens_r, lens_l, grip = u(2.6, 3.4), u(3.0, 7.0), u(0.6, 1.0)
     else:
-        W, Hh, Dd = u(13.0, 15.0), u(9.0, 11.0), u(6.0, 8.0)
+        W, Hh, Dd = u(13.5, 15.5), u(8.5, 10.0), u(6.0, 8.0)
         lens_r, lens_l, grip = u(3.2, 4.0), u(5.0, 12.0), u(0.9, 1.0)
     bev = u(0.3, 1.2)
     body = _rounded_box([Dd / 2, Hh / 2, W / 2], min(bev, 0.45 * min(Dd, Hh)), 3, 0)
@@ -514,7 +519,7 @@ def _camera(rng: np.random.Generator):
     parts.append(B.lathe(24).transformed(t=(Dd / 2 - 0.2 - br + gx * 0.5 * (kind != "compact"),
                                             Hh / 2, W / 2 - gz / 2 - 0.2)))
     if kind == "dslr":  # pentaprism hump over the lens
-        hump_h = u(1.5, 2.5)
+        hump_h = u(1.2, 2.2)
         hp = _rounded_box([Dd * 0.35, hump_h / 2 + 0.3, W * 0.17], 0.5, 2, 0)
         parts.append(hp.transformed(t=(0.0, Hh / 2 + hump_h / 2 - 0.3, zl)))
     elif kind == "mirrorless" and rng.uniform() < 0.6:
