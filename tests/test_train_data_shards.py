@@ -1,0 +1,145 @@
+"""Small, exact ivfc shards for the train tests: analytic ray casting of boxes (NOCS maps), ellipsoids (a stand-in
+consensus shape, IVFC maps) and the NOCS-space ball, in the shard format of ``ivfc render`` (issue 5)."""
+from __future__ import annotations
+
+import io
+import json
+import tarfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from ivfc_tools import conventions as cv
+from ivfc_tools.render.exr import write_exr
+
+K = cv.REAL275_K
+MAP_SIZE, RGB_SIZE, PAD = 128, 256, 2.0
+# per class: box extents (before unit-diagonal normalization)
+EXTENTS = {1: (0.3, 0.9, 0.3), 2: (0.8, 0.35, 0.8), 3: (0.6, 0.45, 0.35), 4: (0.4, 0.6, 0.4),
+           5: (0.9, 0.5, 0.7), 6: (0.55, 0.5, 0.45)}
+COLORS = {1: (200, 60, 60), 2: (60, 200, 60), 3: (60, 60, 200), 4: (200, 200, 60), 5: (200, 60, 200),
+          6: (60, 200, 200)}
+
+
+def half_extents(cid):
+    e = np.asarray(EXTENTS[cid], dtype=np.float64)
+    return e / np.linalg.norm(e) / 2
+
+
+def _ray_box(o, d, h):
+    """Slab test: rays o + l d (n, 3) against the box |p| <= h -> (hit (n,), l (n,), normal axis (n,))."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        l1, l2 = (-h - o) * inv, (h - o) * inv
+    lo, hi = np.minimum(l1, l2), np.maximum(l1, l2)
+    lnear, lfar = lo.max(1), hi.min(1)
+    return (lnear <= lfar) & (lnear > 0), lnear, lo.argmax(1)
+
+
+def _ray_ellipsoid(o, d, radii):
+    o, d = o / radii, d / radii
+    a, b, c = (d * d).sum(1), 2 * (o * d).sum(1), (o * o).sum(1) - 1
+    disc = b * b - 4 * a * c
+    l = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+    return (disc >= 0) & (l > 0), l
+
+
+def _cast(K_crop, n, s, R, t, shape, cid):
+    """Amodal map of one shape through crop camera K_crop (n x n): coords (n, n, 3), mask (n, n), depth, axis."""
+    rays = cv.pixel_rays(K_crop, n, n).reshape(-1, 3)
+    o = np.broadcast_to(-R.T @ t / s, rays.shape)
+    d = rays @ R / s                      # object-frame direction per unit camera z
+    if shape == "box":
+        hit, l, axis = _ray_box(o, d, half_extents(cid))
+    elif shape == "ellipsoid":
+        hit, l = _ray_ellipsoid(o, d, half_extents(cid) * 1.1)
+        axis = np.zeros(len(l), int)
+    else:
+        hit, l = _ray_ellipsoid(o, d, np.full(3, 0.5))
+        axis = np.zeros(len(l), int)
+    p = o + l[:, None] * d
+    p[~hit] = 0
+    depth = np.where(hit, l, 0.0)         # camera z = l since rays have z = 1
+    return (p.reshape(n, n, 3).astype(np.float32), hit.reshape(n, n), depth.reshape(n, n).astype(np.float32),
+            axis.reshape(n, n))
+
+
+def make_sample(key, frame, index, cid, s, R, t, dataset="real275", split="test", occlude=False):
+    """One sample's (json dict, exr bytes, png bytes)."""
+    h = half_extents(cid)
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * h
+    uv = cv.project(cv.to_camera(corners, s, R, t), K)
+    x1, y1 = np.floor(uv.min(0)).astype(int)
+    x2, y2 = np.ceil(uv.max(0)).astype(int)
+    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+    side = PAD * max(x2 - x1, y2 - y1)
+    box = [cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2]
+
+    def crop_K(n):
+        f = n / side
+        return np.array([[K[0, 0] * f, 0, (K[0, 2] - box[0]) * f], [0, K[1, 1] * f, (K[1, 2] - box[1]) * f],
+                         [0, 0, 1]])
+
+    K_map, K_rgb = crop_K(MAP_SIZE), crop_K(RGB_SIZE)
+    ch = {}
+    masks = {}
+    for m, shape in (("nocs", "box"), ("ivfc", "ellipsoid"), ("ball", "ball")):
+        p, mask, depth, _ = _cast(K_map, MAP_SIZE, s, R, t, shape, cid)
+        for c, name in enumerate(cv.COORD_CHANNELS[m]):
+            ch[name] = p[..., c]
+        masks[m] = mask
+        if m == "nocs":
+            ch[cv.DEPTH_CHANNEL] = depth
+    vis = masks["nocs"].copy()
+    if occlude:
+        vis[:, : MAP_SIZE // 2] = False
+    ch["mask.nocs"], ch["mask.ivfc"], ch["mask.ball"] = masks["nocs"], masks["ivfc"], masks["ball"]
+    ch["mask.visible"] = vis
+    # RGB: the box in its class colour, shaded by face, on a grey background
+    _, hit, _, axis = _cast(K_rgb, RGB_SIZE, s, R, t, "box", cid)
+    shade = np.array([0.6, 1.0, 0.8])[axis]
+    rgb = np.full((RGB_SIZE, RGB_SIZE, 3), 90, np.float64)
+    rgb[hit] = np.asarray(COLORS[cid])[None] * shade[hit][:, None]
+    buf = io.BytesIO()
+    Image.fromarray(rgb.astype(np.uint8)).save(buf, format="PNG")
+    meta = {"key": key, "dataset": dataset, "split": split, "frame": frame, "index": index, "instance_id": index + 1,
+            "class_id": cid, "category": cv.category_of(cid), "model": f"box{cid}", "R": R.tolist(),
+            "t": t.tolist(), "s": s, "size": (2 * h / np.linalg.norm(2 * h)).tolist(), "K": K.tolist(),
+            "bbox_xyxy": [int(x1), int(y1), int(x2), int(y2)],
+            "crop": {"box_xyxy": box, "map_size": MAP_SIZE, "rgb_size": RGB_SIZE, "K_map": K_map.tolist(),
+                     "K_rgb": K_rgb.tolist()},
+            "handle_visible": True, "visib_fract": float(vis.sum() / max(1, masks["nocs"].sum()))}
+    return meta, write_exr(None, ch, meta), buf.getvalue()
+
+
+def random_pose(rng):
+    R = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
+    t = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), rng.uniform(0.6, 1.0)])
+    return float(rng.uniform(0.15, 0.3)), R, t
+
+
+def write_shards(out, n_samples, per_shard, seed=0, split="test", per_frame=2):
+    """Write n_samples samples (class ids cycling 1..6, per_frame instances per frame) to shards of per_shard."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    paths, tf = [], None
+    for i in range(n_samples):
+        if i % per_shard == 0:
+            if tf is not None:
+                tf.close()
+            paths.append(out / cv.SHARD_PATTERN.format(dataset="real275", split=split, index=len(paths)))
+            tf = tarfile.open(paths[-1], "w")
+        frame, index = f"scene_1/{i // per_frame:04d}", i % per_frame
+        key = cv.sample_key(frame, index)
+        s, R, t = random_pose(rng)
+        meta, exr, png = make_sample(key, frame, index, i % 6 + 1, s, R, t, split=split, occlude=i % 3 == 0)
+        for ext, data in ((cv.MEMBER_JSON, json.dumps(meta).encode()), (cv.MEMBER_MAPS, exr),
+                          (cv.MEMBER_RGB, png)):
+            ti = tarfile.TarInfo(f"{key}.{ext}")
+            ti.size = len(data)
+            tf.addfile(ti, io.BytesIO(data))
+    tf.close()
+    return [str(p) for p in paths]
