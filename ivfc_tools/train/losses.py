@@ -1,0 +1,66 @@
+"""GIVEPose training losses (REFERENCE §4): L = rot + pm + trans + size + 0.1 NOCS + 0.1 IVFC.
+
+Batch keys used (float32 unless said): 'R' (B, 3, 3) egocentric GT; 'sym' (B,) bool; 't_over_s' (B, 3);
+'size' (B, 3); 'points' (B, P, 3) NOCS; 'nocs' / 'ivfc' / 'ball' (B, 3, M, M) NOCS units with 'mask_nocs' /
+'mask_ivfc' / 'mask_ball' (B, 1, M, M).
+
+- rot   : mean L1 between predicted and GT egocentric matrices; for sym rows the GT is the nearest (L1) of its 360
+          y-rotations R_gt Ry_k (geometry.symmetric_target_with_rot).
+- pm    : point matching, mean L1 between R p and R_gt' p over the model points (same R_gt' as rot).
+- trans : mean L1 on t/s (the decoded SITE translation, scale-normalized, in NOCS diagonals). Chosen over a loss
+          on the raw SITE values so that errors are weighted as the 0.2d / 0.5d metrics weight them.
+- size  : mean L1 on the NOCS-normalized extents (zero in oracle mode, where size is the constant mean size).
+- nocs, ivfc : masked Huber-like coordinate loss d^2/(2*0.03) if d < 0.03 else d - 0.015 per channel, summed over
+          channels and averaged over mask pixels. The GT maps of sym rows are rotated into the chosen GT frame:
+          p' = Ry^T p (R_gt p = R_gt' Ry^T p). The ball variant supervises the IVFC head with 'ball' / 'mask_ball'.
+Weights from ModelConfig (w_*; w_nocs = 0 for no-nocs, w_ivfc = 0 for no-ivfc; terms are still reported).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .geometry import symmetric_target_with_rot
+
+__all__ = ["compute_losses", "coord_loss", "rotate_map"]
+
+COORD_BETA = 0.03
+
+
+def coord_loss(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Masked Huber-like loss; pred, gt (B, 3, M, M), mask (B, 1, M, M) 0/1 -> scalar (per mask pixel)."""
+    d = F.smooth_l1_loss(pred, gt, reduction="none", beta=COORD_BETA)   # 0.5 d^2/beta | d - 0.5 beta
+    return (d * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def rotate_map(m: torch.Tensor, Ry: torch.Tensor) -> torch.Tensor:
+    """NOCS map (B, 3, M, M) -> Ry^T p per pixel (the coordinates of the same surface in the frame R_gt Ry)."""
+    return torch.einsum("bji,bjhw->bihw", Ry, m)
+
+
+def compute_losses(out: dict, batch: dict, cfg) -> dict:
+    """out : GIVEPose.forward output; cfg : ModelConfig. Returns dict of scalar tensors incl. 'total'."""
+    R_gt, Ry = symmetric_target_with_rot(out["R"], batch["R"], batch["sym"], cfg.sym_n)
+    losses = {"rot": (out["R"] - R_gt).abs().mean()}
+    pts = batch["points"]
+    losses["pm"] = (pts @ out["R"].transpose(1, 2) - pts @ R_gt.transpose(1, 2)).abs().mean()
+    losses["trans"] = (out["t_over_s"] - batch["t_over_s"]).abs().mean()
+    if cfg.oracle is None:
+        losses["size"] = (out["size"] - batch["size"]).abs().mean()
+    else:
+        losses["size"] = out["t_over_s"].new_zeros(())
+    zero = out["t_over_s"].new_zeros(())
+    w_nocs = 0.0 if cfg.variant == "no-nocs" else cfg.w_nocs
+    w_ivfc = 0.0 if cfg.variant == "no-ivfc" else cfg.w_ivfc
+    if out.get("nocs") is not None:
+        losses["nocs"] = coord_loss(out["nocs"], rotate_map(batch["nocs"], Ry), batch["mask_nocs"])
+    else:
+        losses["nocs"], w_nocs = zero, 0.0
+    if out.get("ivfc") is not None:
+        key = "ball" if cfg.variant == "ball" else "ivfc"
+        losses["ivfc"] = coord_loss(out["ivfc"], rotate_map(batch[key], Ry), batch["mask_" + key])
+    else:
+        losses["ivfc"], w_ivfc = zero, 0.0
+    losses["total"] = (cfg.w_rot * losses["rot"] + cfg.w_pm * losses["pm"] + cfg.w_trans * losses["trans"]
+                       + cfg.w_size * losses["size"] + w_nocs * losses["nocs"] + w_ivfc * losses["ivfc"])
+    return losses
