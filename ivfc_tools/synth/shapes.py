@@ -345,13 +345,11 @@ def _bowl(rng: np.random.Generator):
     P.to(rb * 0.85, foot_h * 0.5).to(rb * 0.85, 0.0).to(rb, 0.0).to(rb, foot_h)
     P.to(outer_r[1:], wall_y[1:])
     P.arc(outer_r[-1] - w / 2, depth, w / 2, 0.0, np.pi, 5)
-    # inner wall: offset inward (by w horizontally) down to the inner floor
-    inner_r = outer_r - w
+    # inner wall: the outer profile offset inward by w, down to the inner floor
     floor_y = foot_h + w
     yi = np.linspace(1, 0, 15)
     ri = rb - w + (R + rim_out * yi ** 8 - rb) * yi ** p
     P.to(ri[1:], floor_y + yi[1:] * (depth - floor_y), 1).to(0.0, floor_y, 1)
-    del inner_r
     params = dict(rim_radius=R, depth=depth, bottom_radius=rb, flare=p, wall=w, foot_height=foot_h,
                   rim_lip=rim_out)
     return [P.lathe()], params
