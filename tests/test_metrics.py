@@ -297,3 +297,51 @@ def test_curves_are_monotone_and_consistent_with_keys():
     assert c["iou"]["mean"][int(np.argmin(abs(iou - 0.5)))] == pytest.approx(m["scale_agnostic"]["mean"]["NIoU50"])
     assert c["degree"]["mean"][10] == pytest.approx(m["scale_agnostic"]["mean"]["10deg"])
     assert c["shift"]["mean"][20] == pytest.approx(m["scale_agnostic"]["mean"]["0.2d"])
+
+
+def _reference_iou_match(overlaps, thr):
+    """Loop transliteration of the NOCS per-threshold greedy IoU matching (one threshold)."""
+    P, G = overlaps.shape
+    pm, gm = -np.ones(P, int), -np.ones(G, int)
+    for i in range(P):
+        for j in np.argsort(-overlaps[i], kind="stable"):
+            if gm[j] > -1:
+                continue
+            if overlaps[i, j] < thr:
+                break
+            if overlaps[i, j] > thr:
+                gm[j], pm[i] = i, j
+                break
+    return pm, gm
+
+
+def _reference_pose_match(deg, sh, d, t):
+    P, G = deg.shape
+    pm, gm = -np.ones(P, int), -np.ones(G, int)
+    for i in range(P):
+        for j in np.argsort(deg[i] + sh[i], kind="stable"):
+            if gm[j] > -1 or deg[i, j] > d or sh[i, j] > t:
+                continue
+            gm[j], pm[i] = i, j
+            break
+    return pm
+
+
+def test_vectorized_matching_equals_loop_reference():
+    rng = np.random.default_rng(7)
+    thr = np.array([0.0, 0.1, 0.25, 0.3, 0.5, 0.75])
+    dthr, tthr = np.array([0.0, 5, 10, 20, 360]), np.array([0.0, 2, 5, 10, np.inf])
+    for _ in range(40):
+        P, G = rng.integers(0, 6), rng.integers(0, 5)
+        ov = rng.choice([0.0, 0.1, 0.3, 0.5, 0.8], (P, G)) * rng.uniform(0.9, 1.1, (P, G))
+        ov[rng.random((P, G)) < 0.2] = 0.3  # exact ties with a threshold
+        pm, gm = M.match_iou(ov, thr)
+        for k, t in enumerate(thr):
+            rp, rg = _reference_iou_match(ov, t)
+            np.testing.assert_array_equal(pm[k], rp)
+            np.testing.assert_array_equal(gm[k], rg)
+        deg, sh = rng.uniform(0, 25, (P, G)), rng.uniform(0, 12, (P, G))
+        got = M.match_pose(deg, sh, dthr, tthr)
+        for a, d in enumerate(dthr):
+            for b, t in enumerate(tthr):
+                np.testing.assert_array_equal(got[a, b], _reference_pose_match(deg, sh, d, t) > -1)

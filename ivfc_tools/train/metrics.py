@@ -54,12 +54,14 @@ METRIC_KEYS: dict[str, dict[str, tuple]] = {
 
 
 # ------------------------------------------------------------------------------------------- geometry
+_CORNER_SIGNS = np.array([[x, y, z] for x in (1, -1) for y in (1, -1) for z in (1, -1)], dtype=np.float64)
+
+
 def box_corners(RT: np.ndarray, scales: np.ndarray) -> np.ndarray:
-    """Corners (8, 3) of the NOCS box ``±scales/2`` mapped by RT (4, 4) [sR | t] into the camera frame."""
-    signs = np.array([[x, y, z] for x in (1, -1) for y in (1, -1) for z in (1, -1)], dtype=np.float64)
-    p = signs * (np.asarray(scales, dtype=np.float64) / 2.0)
+    """Corners (..., 8, 3) of the NOCS boxes ``±scales/2`` (..., 3) mapped by RT (..., 4, 4) [sR | t] to the camera."""
     RT = np.asarray(RT, dtype=np.float64)
-    return p @ RT[:3, :3].T + RT[:3, 3]
+    p = _CORNER_SIGNS * (np.asarray(scales, dtype=np.float64)[..., None, :] / 2.0)
+    return p @ np.swapaxes(RT[..., :3, :3], -1, -2) + RT[..., None, :3, 3]
 
 
 def y_rotation(theta: float) -> np.ndarray:
@@ -68,30 +70,38 @@ def y_rotation(theta: float) -> np.ndarray:
     return np.array([[c, 0.0, s, 0.0], [0.0, 1.0, 0.0, 0.0], [-s, 0.0, c, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
-def aabb_iou(corners_1: np.ndarray, corners_2: np.ndarray, nocs_axis_bug: bool = False) -> float:
-    """IoU of the axis-aligned boxes around two corner sets (8, 3), camera frame.
+_SYM_ROTATIONS = np.stack([y_rotation(2 * np.pi * i / N_SYM_ROTATIONS) for i in range(N_SYM_ROTATIONS)])
+
+
+def aabb_iou(corners_1: np.ndarray, corners_2: np.ndarray, nocs_axis_bug: bool = False) -> np.ndarray:
+    """IoU (...) of the axis-aligned boxes around corner sets (..., 8, 3) (broadcast), camera frame.
 
     ``nocs_axis_bug`` reproduces NOCS/SPD: min/max taken per corner over its 3 coordinates (axis 0 of (3, 8)).
     """
-    axis = 1 if nocs_axis_bug else 0
+    axis = -1 if nocs_axis_bug else -2
     lo1, hi1 = corners_1.min(axis), corners_1.max(axis)
     lo2, hi2 = corners_2.min(axis), corners_2.max(axis)
     inter_ext = np.minimum(hi1, hi2) - np.maximum(lo1, lo2)
-    inter = 0.0 if np.min(inter_ext) < 0 else float(np.prod(inter_ext))
-    union = float(np.prod(hi1 - lo1) + np.prod(hi2 - lo2) - inter)
-    return inter / union if union > 0 else 0.0
+    inter = np.where(inter_ext.min(-1) < 0, 0.0, np.prod(inter_ext, -1))
+    union = np.prod(hi1 - lo1, -1) + np.prod(hi2 - lo2, -1) - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def iou_matrix(pred_RTs, gt_RTs, pred_scales, gt_scales, symmetric, nocs_axis_bug: bool = False) -> np.ndarray:
+    """3D IoU (P, G) of predictions (P, 4, 4)/(P, 3) and GTs (G, 4, 4)/(G, 3); symmetric (G,) bool GTs take the max
+    over the prediction rotated about its own y axis by 2*pi*i/20 (NOCS ``compute_3d_iou_new``)."""
+    pred_RTs = np.asarray(pred_RTs, dtype=np.float64).reshape(-1, 4, 4)
+    gt_RTs = np.asarray(gt_RTs, dtype=np.float64).reshape(-1, 4, 4)
+    pred_scales = np.asarray(pred_scales, dtype=np.float64).reshape(-1, 3)
+    spun = box_corners(pred_RTs[:, None] @ _SYM_ROTATIONS, pred_scales[:, None])  # (P, 20, 8, 3)
+    gt_c = box_corners(gt_RTs, np.asarray(gt_scales, dtype=np.float64).reshape(-1, 3))  # (G, 8, 3)
+    iou = aabb_iou(spun[:, :, None], gt_c[None, None], nocs_axis_bug)  # (P, 20, G)
+    return np.where(np.asarray(symmetric, dtype=bool)[None, :], iou.max(1), iou[:, 0])
 
 
 def iou_3d(pred_RT, gt_RT, pred_scales, gt_scales, symmetric: bool, nocs_axis_bug: bool = False) -> float:
-    """3D IoU in [0, 1] of a prediction and a GT box; for y-symmetric GT the max over 20 y-rotations of the prediction."""
-    gt_c = box_corners(gt_RT, gt_scales)
-    if not symmetric:
-        return aabb_iou(box_corners(pred_RT, pred_scales), gt_c, nocs_axis_bug)
-    pred_RT = np.asarray(pred_RT, dtype=np.float64)
-    return max(
-        aabb_iou(box_corners(pred_RT @ y_rotation(2 * np.pi * i / N_SYM_ROTATIONS), pred_scales), gt_c, nocs_axis_bug)
-        for i in range(N_SYM_ROTATIONS)
-    )
+    """3D IoU in [0, 1] of one prediction and one GT box (see ``iou_matrix``)."""
+    return float(iou_matrix(pred_RT, gt_RT, pred_scales, gt_scales, [symmetric], nocs_axis_bug)[0, 0])
 
 
 def rotation_error_deg(pred_RT, gt_RT, symmetric: bool) -> float:
@@ -236,8 +246,7 @@ def _evaluate_pass(results: list[dict], pass_name: str, nocs_axis_bug: bool) -> 
             if len(g) == 0 and len(p) == 0:
                 continue
             sym = [_is_symmetric(cat, hv[j] if cat == "mug" else 1) for j in g]
-            overlaps = np.array([[iou_3d(pred_RTs[i], gt_RTs[j], pred_sc[i], gt_sc[j], sym[jj], nocs_axis_bug)
-                                  for jj, j in enumerate(g)] for i in p]).reshape(len(p), len(g))
+            overlaps = iou_matrix(pred_RTs[p], gt_RTs[g], pred_sc[p], gt_sc[g], sym, nocs_axis_bug)
             pm, gm = match_iou(overlaps, IOU_THRESHOLDS)
             a.iou_tp.append(pm > -1)
             a.iou_scores.append(scores[p])
@@ -289,7 +298,7 @@ def _metric_values(pass_name, iou_ap, pose_ap, deg_thr, shift_thr) -> dict[str, 
     return out
 
 
-def evaluate(results: list[dict], absolute: bool = True, nocs_axis_bug: bool = False) -> dict:
+def evaluate(results: list[dict], absolute: bool = True, nocs_axis_bug: bool = False, progress: bool = False) -> dict:
     """NOCS-style metrics of results dicts (results.py format), values in percent.
 
     Returns ``{"scale_agnostic": {"mean": {key: %}, "per_class": {category: {key: %}}},
@@ -298,10 +307,17 @@ def evaluate(results: list[dict], absolute: bool = True, nocs_axis_bug: bool = F
     "counts": {"images": n, "per_class": {category: {"gt", "pred", "gt_matched_iou10_<pass>"}}}}``.
     ``per_class`` holds the classes with GT and ``mean`` averages them; mean values are None when no class has GT.
     Curves: AP vs IoU; AP vs degree at no shift limit; AP vs shift at no rotation limit.
+    ``progress`` shows a tqdm bar per pass (REAL275-sized sets take about a minute on one core).
     """
+    results = list(results)
     out = {"scale_agnostic": None, "absolute": None, "curves": {}, "counts": {}}
     for pass_name in ("scale_agnostic", "absolute") if absolute else ("scale_agnostic",):
-        summary, curves, counts = _evaluate_pass(results, pass_name, nocs_axis_bug)
+        items = results
+        if progress:
+            from tqdm import tqdm
+
+            items = tqdm(results, desc=f"metrics ({pass_name})", unit="image")
+        summary, curves, counts = _evaluate_pass(items, pass_name, nocs_axis_bug)
         out[pass_name] = summary
         out["curves"][pass_name] = curves
         out["counts"].setdefault("per_class", {})
