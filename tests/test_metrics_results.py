@@ -64,7 +64,8 @@ def test_corrupt_pkl_names_the_file(tmp_path):
 
 @pytest.mark.parametrize("mutate, message", [
     (lambda d: d.pop("gt_scales"), r"missing field\(s\) gt_scales"),
-    (lambda d: d.__setitem__("pred_RTs", d["pred_RTs"][:, :3]), r"'pred_RTs' has shape \(3, 3, 4\), expected \(3, 4, 4\)"),
+    (lambda d: d.__setitem__("pred_RTs", d["pred_RTs"][:, :3]),
+     r"'pred_RTs' has shape \(3, 3, 4\), expected \(3, 4, 4\)"),
     (lambda d: d.__setitem__("pred_scores", d["pred_scores"][:2]), r"'pred_scores' has shape \(2,\), expected \(3,\)"),
     (lambda d: d["gt_RTs"].__setitem__((0, 0, 3), np.nan), r"'gt_RTs' has non-finite"),
     (lambda d: d["gt_class_ids"].__setitem__(0, 9), r"class ids outside 0..6"),

@@ -105,7 +105,10 @@ def iou_3d(pred_RT, gt_RT, pred_scales, gt_scales, symmetric: bool, nocs_axis_bu
 
 
 def rotation_error_deg(pred_RT, gt_RT, symmetric: bool) -> float:
-    """Rotation error in degrees: angle between the y axes if ``symmetric``, else geodesic; scale removed by cbrt(det)."""
+    """Rotation error (degrees) of two (4, 4) [sR | t]: angle between the y axes if ``symmetric``, else geodesic.
+
+    The scale is removed first (R = sR / cbrt(det(sR))).
+    """
     R1 = np.asarray(pred_RT, dtype=np.float64)[:3, :3]
     R2 = np.asarray(gt_RT, dtype=np.float64)[:3, :3]
     R1 = R1 / np.cbrt(np.linalg.det(R1))
@@ -120,7 +123,8 @@ def rotation_error_deg(pred_RT, gt_RT, symmetric: bool) -> float:
 
 def translation_error(pred_RT, gt_RT) -> float:
     """||t_pred - t_gt|| in the units of the RTs (metres, or d in the scale-agnostic pass)."""
-    return float(np.linalg.norm(np.asarray(pred_RT, dtype=np.float64)[:3, 3] - np.asarray(gt_RT, dtype=np.float64)[:3, 3]))
+    d = np.asarray(pred_RT, dtype=np.float64)[:3, 3] - np.asarray(gt_RT, dtype=np.float64)[:3, 3]
+    return float(np.linalg.norm(d))
 
 
 def to_scale_agnostic(RTs: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
