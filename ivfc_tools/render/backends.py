@@ -1,0 +1,53 @@
+"""Interchangeable map backends behind one factory: ``make_backend('egl'|'osmesa'|'raycast', w, h)``.
+
+Every backend has ``add_mesh(key, trimesh)``, ``has(key)``, ``resize(w, h)``, ``close()`` and
+``object_coords(key, s, R, t, K) -> (depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool)``:
+the amodal surface of one cached mesh at pose X = s R p + t through the (3, 3) camera K, pixel centres at +0.5.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+BACKENDS = ("egl", "osmesa", "raycast")
+
+
+class GLBackend:
+    """Depth rendering (MSAA off) + back-projection through the inverse pose, via render.core.Renderer."""
+
+    def __init__(self, width: int, height: int, platform: str):
+        from .core import Renderer
+        from .gl import choose_platform
+
+        got = choose_platform(platform)
+        if got != platform:
+            raise RuntimeError(f"GL platform {got!r} already in use in this process; cannot switch to {platform!r}")
+        self.name = platform
+        self.r = Renderer(width, height, platform=platform)
+
+    def has(self, key: str) -> bool:
+        return self.r.has(key)
+
+    def add_mesh(self, key: str, mesh) -> None:
+        self.r.add_mesh(key, mesh)
+
+    def resize(self, width: int, height: int) -> None:
+        self.r.resize(width, height)
+
+    def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray):
+        from .core import Posed
+
+        return self.r.object_coords(Posed(key, float(s), np.asarray(R), np.asarray(t)), K)
+
+    def close(self) -> None:
+        self.r.close()
+
+
+def make_backend(name: str, width: int, height: int):
+    """A backend of the given name rendering (height, width) grids; ValueError for an unknown name."""
+    if name in ("egl", "osmesa"):
+        return GLBackend(width, height, name)
+    if name == "raycast":
+        from .raycast import RaycastBackend
+
+        return RaycastBackend(width, height)
+    raise ValueError(f"unknown backend {name!r} (expected one of {', '.join(BACKENDS)})")

@@ -1,0 +1,429 @@
+"""``ivfc render`` as a function: frames -> ordered items -> shards -> manifest.
+
+Order and partition
+-------------------
+Items (one per annotated instance) are sorted by sample key; item i belongs to shard i // shard_size, so shard
+contents never depend on skips, workers or partitions. ``num_shards K, shard_index I`` renders the shards j with
+j % K == I. Workers (spawned processes, each with one backend and a mesh cache) render + encode whole frames
+(images decoded once per frame); the main process receives results in item order and streams them into the
+shard, so the bytes are identical for any number of workers.
+
+State on disk (OUT)
+-------------------
+``<dataset>-<split>-%06d.tar`` complete shards (written as ``.tmp``, then renamed); ``.ivfc-render/params.json``
+the run-invariant parameters (a --resume with other parameters is refused); ``.ivfc-render/<shard>.json`` per
+finished shard (samples, sha256, skipped items) written after the rename; ``manifest.json`` written last,
+atomically, once every shard of the split is finished (a partition run that is not the last writes
+``manifest.part-I-of-K.json`` instead).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import conventions as cv
+from .backends import BACKENDS, make_backend
+from .datasets.base import Frame, Instance
+from .maps import MapParams, render_instance
+from .shards import TMP_SUFFIX, ShardError, ShardWriter, encode_sample, sha256_file
+
+STATE_DIR = ".ivfc-render"
+STAGES = ("read", "render", "encode", "write")
+
+
+class RenderError(RuntimeError):
+    """A problem that stops the whole run; ``str(e)`` is one line naming the file or option."""
+
+
+@dataclass
+class RenderConfig:
+    """Everything ``ivfc render`` takes besides the frames."""
+
+    dataset: str
+    split: str
+    root: str
+    priors: Path
+    out: Path
+    backend: str = "egl"
+    workers: int = 1
+    params: MapParams = field(default_factory=MapParams)
+    shard_size: int = 1000
+    num_shards: int = 1
+    shard_index: int = 0
+    resume: bool = False
+    progress: bool = True
+
+    def invariant(self, n_items: int, priors_hash: str) -> dict:
+        """The parameters that determine the output bytes (not workers, partition or resume)."""
+        return {"dataset": self.dataset, "split": self.split, "root": str(self.root), "priors": str(self.priors),
+                "priors_hash": priors_hash, "backend": self.backend, "shard_size": self.shard_size,
+                "items": n_items, **self.params.as_dict()}
+
+
+# --------------------------------------------------------------------------------------------- priors
+def consensus_path(priors: Path, category: str) -> Path:
+    return Path(priors) / category / "consensus.obj"
+
+
+def load_consensus(priors: Path, category: str):
+    """Consensus mesh (trimesh, NOCS frame) of a category; RenderError naming the file if missing/unusable."""
+    from ..meshio import MeshError, load_nocs_mesh
+
+    try:
+        from ..prior.store import load_consensus as store_load  # the prior stage's reader, once it exists
+    except ImportError:
+        store_load = None
+    try:
+        if store_load is not None:
+            return store_load(priors, category)
+        path = consensus_path(priors, category)
+        if not path.is_file():
+            raise MeshError(path, f"missing consensus mesh for category {category!r} (run ivfc build-prior)")
+        return load_nocs_mesh(path, "nocs")
+    except RenderError:
+        raise
+    except (MeshError, OSError, ValueError, KeyError) as e:
+        raise RenderError(f"{e}" if str(priors) in str(e) else f"{priors}: priors for {category!r}: {e}") from None
+
+
+def priors_hash(priors: Path, categories) -> str:
+    """prior.store.manifest_hash when available, else sha256 over the consensus meshes used."""
+    try:
+        from ..prior.store import manifest_hash
+
+        return manifest_hash(priors)
+    except ImportError:
+        h = hashlib.sha256()
+        for c in sorted(categories):
+            h.update(c.encode())
+            h.update(consensus_path(priors, c).read_bytes())
+        return h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------- worker
+class Worker:
+    """One process's renderer: a backend sized (map, map), a mesh cache, and the per-frame render loop."""
+
+    def __init__(self, backend: str, params: MapParams, priors: Path):
+        self.params = params
+        self.priors = Path(priors)
+        self.backend = make_backend(backend, params.map_size, params.map_size)
+        self.bad: dict[str, str] = {}
+
+    def _mesh(self, key: str, load) -> str | None:
+        """Cache key if the mesh is (now) cached; None if it cannot be loaded (reason in self.bad)."""
+        if self.backend.has(key):
+            return key
+        if key in self.bad:
+            return None
+        try:
+            self.backend.add_mesh(key, load())
+        except (ValueError, OSError, RenderError) as e:
+            self.bad[key] = str(e)
+            return None
+        return key
+
+    def model_key(self, inst: Instance) -> tuple[str | None, str | None]:
+        """(cache key, skip reason) of an instance model; (None, None) when it has no model (Wild6D)."""
+        if inst.model_path is None:
+            return None, None
+        from ..meshio import load_nocs_mesh
+
+        shift = None if inst.mug_shift is None else np.asarray(inst.mug_shift, np.float64).reshape(3)
+        key = f"model:{inst.model_kind}:{inst.model_path}"
+        if shift is not None:
+            key += f":mug{shift.tolist()}x{float(inst.mug_scale)!r}"
+
+        def load():
+            m = load_nocs_mesh(inst.model_path, inst.model_kind)
+            if shift is not None:  # mug_meta: new model = scale * (old + shift), as the reader's pose expects
+                m.vertices = float(inst.mug_scale) * (m.vertices + shift)
+            return m
+
+        got = self._mesh(key, load)
+        return got, (None if got else self.bad[key])
+
+    def consensus_key(self, category: str) -> tuple[str | None, str | None]:
+        key = f"consensus:{category}"
+        got = self._mesh(key, lambda: load_consensus(self.priors, category))
+        return got, (None if got else self.bad[key])
+
+    def process(self, frame: Frame, items: list[tuple[int, Instance]]):
+        """Render the given (item id, instance) of one frame -> ([(item, key, members | None, reason | None)],
+        timings {stage: seconds})."""
+        from .datasets.io import DatasetError, read_color, read_mask
+
+        tm = dict.fromkeys(STAGES, 0.0)
+        t0 = time.perf_counter()
+        out = []
+        try:
+            color = read_color(frame.color_path)
+            kind = "binary" if frame.dataset == "wild6d" else "ids"
+            ids = read_mask(frame.mask_path, kind)
+            if ids.shape != color.shape[:2]:
+                raise DatasetError(frame.mask_path, f"mask {ids.shape} and colour {color.shape[:2]} differ in size")
+        except (DatasetError, OSError, ValueError) as e:
+            tm["read"] += time.perf_counter() - t0
+            return [(i, cv.sample_key(frame.frame, inst.index), None, f"corrupt frame: {e}") for i, inst in items], tm
+        tm["read"] += time.perf_counter() - t0
+        for i, inst in items:
+            key = cv.sample_key(frame.frame, inst.index)
+            t1 = time.perf_counter()
+            mkey, reason = self.model_key(inst)
+            ckey, creason = self.consensus_key(inst.category)
+            reason = reason or creason
+            if reason is None:
+                try:
+                    visible = ids == (1 if frame.dataset == "wild6d" else inst.instance_id)
+                    sample = render_instance(self.backend, frame, inst, color, visible, self.params, mkey, ckey)
+                except ValueError as e:  # e.g. an empty bbox
+                    reason = f"{frame.frame} #{inst.index}: {e}"
+            t2 = time.perf_counter()
+            tm["render"] += t2 - t1
+            if reason is not None:
+                out.append((i, key, None, reason))
+                continue
+            out.append((i, key, encode_sample(sample, self.params.half), None))
+            tm["encode"] += time.perf_counter() - t2
+        return out, tm
+
+    def close(self) -> None:
+        self.backend.close()
+
+
+_WORKER: Worker | None = None
+
+
+def _init_worker(backend: str, params: MapParams, priors: str) -> None:
+    global _WORKER
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = Worker(backend, params, Path(priors))
+
+
+def _run_task(task):
+    frame, items = task
+    return _WORKER.process(frame, items)
+
+
+# --------------------------------------------------------------------------------------------- planning
+def plan_items(frames) -> list[tuple[Frame, Instance]]:
+    """All (frame, instance) of a split sorted by sample key; RenderError on duplicate keys."""
+    items = [(f, inst) for f in frames for inst in f.instances]
+    items.sort(key=lambda fi: cv.sample_key(fi[0].frame, fi[1].index))
+    keys = [cv.sample_key(f.frame, i.index) for f, i in items]
+    for a, b in zip(keys, keys[1:]):
+        if a == b:
+            raise RenderError(f"duplicate sample key {a!r} (two frames or labels map to the same key)")
+    return items
+
+
+def tasks_for(items: list[tuple[Frame, Instance]], ids: list[int]) -> list[tuple[Frame, list[tuple[int, Instance]]]]:
+    """Consecutive item ids of the same frame -> one task (frame decoded once)."""
+    tasks: list = []
+    for i in ids:
+        f, inst = items[i]
+        if tasks and tasks[-1][0] is f:
+            tasks[-1][1].append((i, inst))
+        else:
+            tasks.append((f, [(i, inst)]))
+    return tasks
+
+
+def shard_name(cfg: RenderConfig, j: int) -> str:
+    return cv.SHARD_PATTERN.format(dataset=cfg.dataset, split=cfg.split, index=j)
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + TMP_SUFFIX)
+    try:
+        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise RenderError(f"{path}: cannot write ({e.strerror or e})") from None
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    out = {}
+    for p in ("ivfc", "numpy", "OpenEXR", "pyrender", "PyOpenGL", "open3d", "trimesh", "Pillow", "webdataset"):
+        try:
+            out[p] = md.version(p)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def _finished(out: Path, name: str) -> dict | None:
+    """The state of a finished shard (tar present, sha256 matches its state file), else None."""
+    st, tar = out / STATE_DIR / f"{name}.json", out / name
+    if not (st.is_file() and tar.is_file()):
+        return None
+    try:
+        state = json.loads(st.read_text())
+    except ValueError:
+        return None
+    return state if state.get("sha256") == sha256_file(tar) else None
+
+
+# --------------------------------------------------------------------------------------------- run
+@dataclass
+class RenderResult:
+    manifest_path: Path | None
+    shards_rendered: list[str]
+    shards_kept: list[str]
+    samples: int
+    skipped: list[dict]
+    seconds: float
+    timings: dict
+
+    @property
+    def rate(self) -> float:
+        return self.samples / self.seconds if self.seconds > 0 else 0.0
+
+
+def run_render(frames, cfg: RenderConfig) -> RenderResult:
+    """Render a split (see module doc). RenderError for anything that stops the run (nothing complete lost)."""
+    if cfg.backend not in BACKENDS:
+        raise RenderError(f"--backend {cfg.backend!r}: expected one of {', '.join(BACKENDS)}")
+    if cfg.shard_size < 1 or cfg.workers < 1 or cfg.num_shards < 1 or not 0 <= cfg.shard_index < cfg.num_shards:
+        raise RenderError("need --shard-size >= 1, --workers >= 1, 0 <= --shard-index < --num-shards")
+    items = plan_items(frames)
+    cats = sorted({inst.category for _, inst in items})
+    for c in cats:  # fail early and clearly: nothing can be rendered for a category without its prior
+        load_consensus(cfg.priors, c)
+    phash = priors_hash(cfg.priors, cats)
+    out = Path(cfg.out)
+    (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
+    inv = cfg.invariant(len(items), phash)
+    pfile = out / STATE_DIR / "params.json"
+    if pfile.is_file():
+        old = json.loads(pfile.read_text())
+        if old != inv:
+            diff = sorted(k for k in set(old) | set(inv) if old.get(k) != inv.get(k))
+            raise RenderError(f"{out}: holds a render with other parameters ({', '.join(diff)}); use another --out")
+        existing = sorted(p.name for p in out.glob(f"{cfg.dataset}-{cfg.split}-*.tar"))
+        if existing and not cfg.resume and cfg.num_shards == 1:
+            raise RenderError(f"{out}: already has {len(existing)} shards; pass --resume to finish it or use another --out")
+    else:
+        _write_json_atomic(pfile, inv)
+
+    n_shards = math.ceil(len(items) / cfg.shard_size)
+    mine = [j for j in range(n_shards) if j % cfg.num_shards == cfg.shard_index]
+    todo, kept = [], []
+    for j in mine:
+        (kept if cfg.resume and _finished(out, shard_name(cfg, j)) else todo).append(j)
+    ids = [i for j in todo for i in range(j * cfg.shard_size, min((j + 1) * cfg.shard_size, len(items)))]
+    tasks = tasks_for(items, ids)
+
+    timings = dict.fromkeys(STAGES, 0.0)
+    rendered, skipped_now, n_samples = [], [], 0
+    t_start = time.perf_counter()
+    pool = None
+    try:
+        if cfg.workers > 1 and len(tasks) > 1:
+            ctx = mp.get_context("spawn")
+            pool = ctx.Pool(min(cfg.workers, len(tasks)), initializer=_init_worker,
+                            initargs=(cfg.backend, cfg.params, str(cfg.priors)))
+            results = pool.imap(_run_task, tasks, chunksize=1)
+            worker = None
+        else:
+            worker = Worker(cfg.backend, cfg.params, cfg.priors) if tasks else None
+            results = (worker.process(f, its) for f, its in tasks)
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(ids), unit="inst", desc=f"render {cfg.dataset}/{cfg.split}",
+                   disable=not cfg.progress, dynamic_ncols=True)
+        writer, cur, state = None, None, None
+        for res, tm in results:
+            for k in ("read", "render", "encode"):
+                timings[k] += tm[k]
+            for i, key, members, reason in res:
+                j = i // cfg.shard_size
+                if j != cur:
+                    if writer is not None:
+                        rendered.append(_close_shard(out, writer, state, timings))
+                    cur = j
+                    name = shard_name(cfg, j)
+                    writer = ShardWriter(out / name)
+                    last = min((j + 1) * cfg.shard_size, len(items))
+                    state = {"name": name, "shard": j, "items": [j * cfg.shard_size, last], "samples": 0,
+                             "skipped": []}
+                t0 = time.perf_counter()
+                if members is None:
+                    f, inst = items[i]
+                    state["skipped"].append({"key": key, "frame": f.frame, "index": int(inst.index),
+                                             "reason": reason})
+                else:
+                    writer.add(key, members)
+                    state["samples"] += 1
+                    n_samples += 1
+                timings["write"] += time.perf_counter() - t0
+                bar.update(1)
+        if writer is not None:
+            rendered.append(_close_shard(out, writer, state, timings))
+        bar.close()
+    except ShardError as e:
+        raise RenderError(str(e)) from None
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        if "writer" in locals() and writer is not None and not writer.closed:
+            writer.abort()
+        if "worker" in locals() and worker is not None:
+            worker.close()
+    seconds = time.perf_counter() - t_start
+    for r in rendered:
+        skipped_now += r["skipped"]
+    manifest_path = _write_manifest(out, cfg, inv, n_shards, mine)
+    return RenderResult(manifest_path, [r["name"] for r in rendered], [shard_name(cfg, j) for j in kept],
+                        n_samples, skipped_now, seconds, timings)
+
+
+def _close_shard(out: Path, writer: ShardWriter, state: dict, timings: dict) -> dict:
+    t0 = time.perf_counter()
+    state["sha256"] = writer.close()
+    _write_json_atomic(out / STATE_DIR / f"{state['name']}.json", state)
+    timings["write"] += time.perf_counter() - t0
+    return state
+
+
+def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, n_shards: int, mine: list[int]) -> Path:
+    states = [_finished(out, shard_name(cfg, j)) for j in range(n_shards)]
+    complete = all(s is not None for s in states)
+    sel = range(n_shards) if complete else mine
+    shards = [{"name": states[j]["name"], "samples": states[j]["samples"], "sha256": states[j]["sha256"],
+               "items": states[j]["items"]} for j in sel if states[j] is not None]
+    skipped = [sk for j in sel if states[j] is not None for sk in states[j]["skipped"]]
+    manifest = {
+        "format": "ivfc-render/1",
+        "dataset": cfg.dataset, "split": cfg.split, "root": str(cfg.root),
+        "priors": str(cfg.priors), "priors_hash": inv["priors_hash"], "backend": cfg.backend,
+        "parameters": {k: inv[k] for k in ("map_size", "rgb_size", "pad", "ball_radius", "half", "shard_size")},
+        "channels": {"coords": {m: list(c) for m, c in cv.COORD_CHANNELS.items()}, "masks": list(cv.MASK_CHANNELS),
+                     "depth": cv.DEPTH_CHANNEL, "exr_meta_attribute": cv.EXR_META_ATTR},
+        "members": [cv.MEMBER_JSON, cv.MEMBER_MAPS, cv.MEMBER_RGB],
+        "versions": _versions(),
+        "shards": shards,
+        "totals": {"instances": inv["items"], "shards": n_shards, "samples": sum(s["samples"] for s in shards),
+                   "skipped": len(skipped)},
+        "skipped": skipped,
+        "complete": complete,
+    }
+    if complete:
+        path = out / "manifest.json"
+    else:
+        manifest["partition"] = {"num_shards": cfg.num_shards, "shard_index": cfg.shard_index}
+        path = out / f"manifest.part-{cfg.shard_index}-of-{cfg.num_shards}.json"
+    _write_json_atomic(path, manifest)
+    return path

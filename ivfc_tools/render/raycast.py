@@ -1,0 +1,69 @@
+"""Exact float object coordinates by open3d ray casting (no GL): the ``raycast`` backend.
+
+Rays are cast in the object's NOCS frame: a camera ray X(λ) = λ d (d = K^-1 [u+.5, v+.5, 1], d_z = 1)
+becomes p(λ) = R^T (λ d - t) / s, so the hit parameter λ is the metric depth Z directly. The hit point is
+rebuilt from the triangle's vertices and the hit's barycentrics (float64), not from λ.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import conventions as cv
+
+
+class RaycastBackend:
+    """Per-mesh RaycastingScene cache; ``object_coords`` gives amodal (depth, coords, mask) of one object."""
+
+    name = "raycast"
+
+    def __init__(self, width: int, height: int):
+        import open3d as o3d  # imported lazily: importing open3d costs ~1 s
+
+        self._o3d = o3d
+        self.width, self.height = int(width), int(height)
+        self._scenes: dict[str, tuple[object, np.ndarray]] = {}
+
+    def has(self, key: str) -> bool:
+        return key in self._scenes
+
+    def add_mesh(self, key: str, mesh) -> None:
+        """Cache a trimesh (NOCS frame) under ``key``."""
+        if key in self._scenes:
+            return
+        o3d = self._o3d
+        v = np.ascontiguousarray(mesh.vertices, dtype=np.float32)
+        f = np.ascontiguousarray(mesh.faces, dtype=np.uint32)
+        scene = o3d.t.geometry.RaycastingScene(nthreads=1)
+        scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
+        tri = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]  # (m, 3, 3)
+        self._scenes[key] = (scene, tri)
+
+    def resize(self, width: int, height: int) -> None:
+        self.width, self.height = int(width), int(height)
+
+    def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray):
+        """Amodal depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool of mesh ``key``."""
+        scene, tri = self._scenes[key]
+        h, w = self.height, self.width
+        d = cv.pixel_rays(K, w, h).reshape(-1, 3)
+        R = np.asarray(R, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64).reshape(3)
+        o = np.broadcast_to(-(R.T @ t) / s, d.shape)
+        dn = d @ R / s  # R^T d / s per row
+        rays = np.ascontiguousarray(np.concatenate([o, dn], axis=1), dtype=np.float32)
+        ans = scene.cast_rays(self._o3d.core.Tensor(rays))
+        lam = ans["t_hit"].numpy()
+        mask = np.isfinite(lam)
+        coords = np.zeros((h * w, 3), dtype=np.float32)
+        depth = np.zeros(h * w, dtype=np.float32)
+        if mask.any():
+            pid = ans["primitive_ids"].numpy()[mask].astype(np.int64)
+            uv = ans["primitive_uvs"].numpy()[mask].astype(np.float64)
+            T = tri[pid]
+            p = (1.0 - uv[:, :1] - uv[:, 1:]) * T[:, 0] + uv[:, :1] * T[:, 1] + uv[:, 1:] * T[:, 2]
+            coords[mask] = p
+            depth[mask] = (p @ R.T * s + t)[:, 2]
+        return depth.reshape(h, w), coords.reshape(h, w, 3), mask.reshape(h, w)
+
+    def close(self) -> None:
+        self._scenes.clear()

@@ -1,0 +1,167 @@
+"""Maps are exact: every covered pixel lies on its surface and on its pixel's ray, for both backends."""
+import numpy as np
+import pytest
+import trimesh
+
+from ivfc_tools import conventions as cv
+from ivfc_tools.render.backends import make_backend
+from ivfc_tools.render.crop import crop_bilinear, crop_bilinear_reference, crop_box, crop_nearest
+from ivfc_tools.render.datasets.io import read_color, read_mask
+from ivfc_tools.render.exr import read_exr
+from ivfc_tools.render.fixtures import fixture_consensus, fixture_models, make_scenes
+from ivfc_tools.render.maps import MapParams, render_instance
+from ivfc_tools.render.shards import encode_sample
+
+PARAMS = MapParams(map_size=96, rgb_size=128)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("maps")
+    return make_scenes(root, n_frames=3, per_frame=3, seed=3, width=640, height=480)
+
+
+def _render_all(backend_name, frames, params=PARAMS):
+    be = make_backend(backend_name, params.map_size, params.map_size)
+    for name, m in fixture_models().items():
+        be.add_mesh(name, m)
+    for cat, m in fixture_consensus().items():
+        be.add_mesh("c:" + cat, m)
+    out = []
+    for f in frames:
+        color, ids = read_color(f.color_path), read_mask(f.mask_path)
+        for inst in f.instances:
+            out.append((f, inst, render_instance(be, f, inst, color, ids == inst.instance_id, params,
+                                                 inst.model, "c:" + inst.category)))
+    be.close()
+    return out
+
+
+@pytest.fixture(scope="module")
+def egl_samples(scenes):
+    return _render_all("egl", scenes)
+
+
+@pytest.fixture(scope="module")
+def ray_samples(scenes):
+    return _render_all("raycast", scenes)
+
+
+def _coords(ch, m):
+    return np.stack([ch[c] for c in cv.COORD_CHANNELS[m]], -1)
+
+
+def _check_on_surface_and_ray(ch, meta, inst, tol):
+    Km = np.array(meta["crop"]["K_map"])
+    s, R, t = inst.s, inst.R, inst.t
+    surfaces = {"nocs": fixture_models()[inst.model], "ivfc": fixture_consensus()[inst.category], "ball": None}
+    for m, mesh in surfaces.items():
+        mask = ch[f"mask.{m}"] > 0.5
+        assert mask.sum() > 50, (m, meta["key"])
+        p = _coords(ch, m)[mask].astype(np.float64)
+        assert np.all(_coords(ch, m)[~mask] == 0)
+        if mesh is None:
+            dist = np.abs(np.linalg.norm(p, axis=1) - PARAMS.ball_radius)
+        else:
+            _, dist, _ = trimesh.proximity.closest_point(mesh, p)
+        assert dist.max() < tol, (m, dist.max())
+        X = cv.to_camera(p, s, R, t)
+        uv = cv.project(X, Km)
+        vs, us = np.nonzero(mask)
+        # on the pixel's ray: tol NOCS units at distance z is tol*s/z*f pixels
+        px_tol = 1e-3 + tol * s / X[:, 2].min() * Km[0, 0]
+        assert np.abs(uv - np.stack([us + 0.5, vs + 0.5], 1)).max() < px_tol, m
+        if m == "nocs":
+            assert np.abs(X[:, 2] - ch[cv.DEPTH_CHANNEL][mask]).max() < 1e-5 + 2 * tol * s * (tol > 1e-4)
+            assert np.all(ch[cv.DEPTH_CHANNEL][~mask] == 0)
+
+
+@pytest.mark.parametrize("which", ["egl", "raycast"])
+def test_every_covered_pixel_is_on_its_surface_and_ray(which, egl_samples, ray_samples):
+    samples = egl_samples if which == "egl" else ray_samples
+    assert len(samples) >= 6
+    for f, inst, smp in samples:
+        _check_on_surface_and_ray(smp.channels, smp.meta, inst, 1e-4)
+
+
+def test_half_precision_within_1e3(egl_samples):
+    for f, inst, smp in egl_samples[:4]:
+        ch, meta = read_exr(encode_sample(smp, half=True)[cv.MEMBER_MAPS])
+        _check_on_surface_and_ray(ch, meta, inst, 1e-3)
+
+
+def test_visible_mask_is_inside_amodal_nocs_mask(egl_samples):
+    """Only resampling-edge pixels (within one source pixel of the amodal silhouette) may leave it: <= 1% overall."""
+    from scipy import ndimage
+
+    n_vis = n_bad = 0
+    for f, inst, smp in egl_samples:
+        vis, nocs = smp.channels["mask.visible"] > 0.5, smp.channels["mask.nocs"] > 0.5
+        assert vis.sum() > 0
+        bad = vis & ~nocs
+        sc = PARAMS.map_size / (smp.meta["crop"]["box_xyxy"][2] - smp.meta["crop"]["box_xyxy"][0])
+        if bad.any():
+            assert ndimage.distance_transform_edt(~nocs)[bad].max() <= max(sc, 1.0) * np.sqrt(2) + 1e-6, smp.key
+        n_vis, n_bad = n_vis + vis.sum(), n_bad + bad.sum()
+        assert 0 < smp.meta["visib_fract"] <= 1.0
+    assert n_bad <= 0.01 * n_vis, (n_bad, n_vis)
+
+
+def test_backends_agree(egl_samples, ray_samples):
+    for (_, _, a), (_, _, b) in zip(egl_samples, ray_samples):
+        for m in cv.COORD_MAPS:
+            ma, mb = a.channels[f"mask.{m}"] > 0.5, b.channels[f"mask.{m}"] > 0.5
+            assert (ma != mb).mean() <= 0.005, (m, (ma != mb).sum())
+            both = ma & mb
+            d = np.abs(_coords(a.channels, m)[both] - _coords(b.channels, m)[both])
+            assert d.mean() <= 1e-4, (m, d.mean())
+
+
+def test_crop_camera_and_sample_json(scenes, egl_samples):
+    f, inst, smp = egl_samples[0]
+    meta = smp.meta
+    x1, y1, x2, y2 = inst.bbox_xyxy
+    bx = meta["crop"]["box_xyxy"]
+    side = 2.0 * max(x2 - x1, y2 - y1)
+    assert np.allclose([bx[2] - bx[0], bx[3] - bx[1]], side)
+    assert np.allclose([(bx[0] + bx[2]) / 2, (bx[1] + bx[3]) / 2], [(x1 + x2) / 2, (y1 + y2) / 2])
+    sc = PARAMS.map_size / side
+    Km = np.array(meta["crop"]["K_map"])
+    assert np.isclose(Km[0, 0], f.K[0, 0] * sc) and np.isclose(Km[0, 2], (f.K[0, 2] - bx[0]) * sc)
+    # a source point projects into the crop grid consistently: u' = (u - x0) * sc
+    X = np.array([[0.03, -0.02, 0.7]])
+    assert np.allclose(cv.project(X, Km), (cv.project(X, f.K) - [bx[0], bx[1]]) * sc)
+    for k in ("key", "dataset", "split", "frame", "index", "instance_id", "class_id", "category", "model", "R", "t",
+              "s", "size", "K", "bbox_xyxy", "crop", "handle_visible", "visib_fract", "has_nocs"):
+        assert k in meta
+    assert meta["key"] == cv.sample_key(f.frame, inst.index) and "." not in meta["key"]
+    assert smp.rgb.shape == (PARAMS.rgb_size, PARAMS.rgb_size, 3)
+
+
+def test_no_model_gives_zero_nocs(scenes):
+    f = scenes[0]
+    inst = f.instances[0]
+    be = make_backend("raycast", 32, 32)
+    be.add_mesh("c", fixture_consensus()[inst.category])
+    smp = render_instance(be, f, inst, read_color(f.color_path), read_mask(f.mask_path) == inst.instance_id,
+                          MapParams(map_size=32, rgb_size=32), None, "c")
+    assert smp.meta["has_nocs"] is False and smp.meta["visib_fract"] is None
+    assert smp.channels["mask.nocs"].sum() == 0 and np.all(smp.channels["nocs.R"] == 0)
+    assert smp.channels["mask.ivfc"].sum() > 0 and smp.channels["mask.visible"].sum() > 0
+
+
+def test_resampling_conventions():
+    img = np.arange(20 * 30, dtype=np.int32).reshape(20, 30)
+    box = crop_box((10, 4, 14, 8), 1.0)  # 4x4 box at integer pixels, identity scale
+    np.testing.assert_array_equal(crop_nearest(img, box, 4), img[4:8, 10:14])
+    np.testing.assert_array_equal(crop_nearest(img, box, 8)[::2, ::2], img[4:8, 10:14])  # 2x up: each pixel twice
+    box_out = crop_box((-4, -4, 4, 4), 1.0)
+    assert np.all(crop_nearest(img, box_out, 8)[:4] == 0) and crop_nearest(img, box_out, 8)[4, 4] == img[0, 0]
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (40, 50, 3)).astype(np.uint8)
+    for b, n in (((12, 10, 30, 28), 64), ((5, 5, 45, 35), 24)):
+        box = crop_box(b, 1.2)
+        d = np.abs(crop_bilinear(rgb, box, n).astype(int) - crop_bilinear_reference(rgb, box, n).astype(int))
+        assert d.max() <= 1
+    with pytest.raises(ValueError, match="empty bbox"):
+        crop_box((3, 3, 3, 9), 2.0)
