@@ -30,13 +30,13 @@ class SplitReport:
         return [s for s in self.skipped if s.kind == kind]
 
 
-def check_split(name: str, root, split: str, **opts) -> SplitReport:
+def check_split(name: str, root, split: str, progress: bool = False, **opts) -> SplitReport:
     """Iterate one split fully (loading every image, label and model file reference) and count."""
     rep = SplitReport(name, split)
     try:
         ds = open_dataset(name, root, split, **opts)
         rep.listed = len(ds)
-        for fr in ds.frames():
+        for fr in ds.frames(progress=progress):
             rep.frames += 1
             rep.sources[fr.label_source] += 1
             for inst in fr.instances:
@@ -47,9 +47,9 @@ def check_split(name: str, root, split: str, **opts) -> SplitReport:
     return rep
 
 
-def check_dataset(name: str, root, splits=None, **opts) -> list[SplitReport]:
-    """Reports of the given splits (default: all splits of the dataset)."""
-    return [check_split(name, root, s, **opts) for s in (splits or SPLITS[name])]
+def check_dataset(name: str, root, splits=None, progress: bool = False, **opts) -> list[SplitReport]:
+    """Reports of the given splits (default: all splits of the dataset); ``progress``: a tqdm bar per split."""
+    return [check_split(name, root, s, progress, **opts) for s in (splits or SPLITS[name])]
 
 
 def _reason_class(reason: str) -> str:

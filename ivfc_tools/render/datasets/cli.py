@@ -40,8 +40,8 @@ def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive
     from .io import DatasetError
 
     try:
-        reports = check_dataset(dataset, root, [split] if split else None, cache_dir=cache_dir, derive=derive,
-                                mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame)
+        reports = check_dataset(dataset, root, [split] if split else None, progress=True, cache_dir=cache_dir,
+                                derive=derive, mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame)
     except DatasetError as e:
         raise click.ClickException(str(e)) from None
     click.echo(format_report(reports, examples))

@@ -272,7 +272,7 @@ class NocsDataset(Dataset):
             self._skip(where, f"model file {mpath} missing")
             return None
         try:
-            size = lab["size"][i] if "size" in lab else self._size(epath)
+            size = lab["size"][i] / np.linalg.norm(lab["size"][i]) if "size" in lab else self._size(epath)
         except DatasetError as e:
             self._skip(e.path, f"{e.problem} (model of instance {inst_id} in {P['meta']})")
             return None
