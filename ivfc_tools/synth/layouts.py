@@ -1,0 +1,366 @@
+"""Writers of the synthetic data in the REAL275 / CAMERA25 / Wild6D file layouts (REFERENCE §2).
+
+Tree under the output root (only what the requested layouts need):
+
+* ``obj_models/{train,val}/<synset>/<model_id>/model.obj`` CAMERA-style: NOCS-normalized (bbox centre 0,
+  diagonal 1), stored z-flipped (vertices * [1, 1, -1], winding reversed) so that a loader applying the z-flip
+  gets the canonical mesh; ``bbox.txt`` 2x3 (row 0 max, row 1 min) of the vertices *as stored in the file*
+  (the file's z-flipped frame; the meshes are bbox-centred, so max = -min in either frame).
+* ``obj_models/{real_train,real_test}/<name>.obj`` REAL-style: metric (m), centred, canonical orientation;
+  ``<name>.txt`` one line of 3 metric extents (points / ||extents|| = NOCS). Names ``<cat>_<colour>_<n>``,
+  n counted per category over both splits (train and test instances are disjoint).
+* ``Real/{train,test}/scene_N/%04d_{color,depth,mask,coord}.png`` + ``_meta.txt`` (``inst_id cls_id name``)
+  + SPD ``_label.pkl``; ``gts/real_test/results_real_test_scene_N_%04d.pkl``. Depth uint16 mm with mild
+  sensor noise (sigma 1 mm) and a few holes (0).
+* ``CAMERA/{train,val}/%05d/%04d_*`` (3-channel depth, exact, 32001 = none; ``_meta.txt``
+  ``inst_id cls_id synset model_id``); ``gts/val/results_val_%05d_%04d.pkl``.
+* ``Wild6D/test_set/test_list_<cat>.txt`` (lines ``test_set/<cat>/<seq>/<obj>/rgbd/<n>.jpg``),
+  ``Wild6D/test_set/<cat>/<seq>/<obj>/images/<n>.jpg|<n>-mask.png|<n>-depth.png``, per-video ``metadata``
+  JSON (``K`` 9 floats column-major, ``w`` 480, ``h`` 640), ``Wild6D/pkl_annotations/<cat>/<cat>-<seq>-<obj>.pkl``
+  = {'annotations': [per frame n: {name, class_id, rotation, translation, size (metric extents)}]}. One object
+  per video (a real_test model; ``name`` is its model name). Videos whose (category index in
+  conventions.WILD6D_CATEGORIES + video index) is odd store the rotation with its third column negated (det = -1, the real data's quirk); readers recover R by negating
+  column 2 again.
+
+Label/gts contents: ``_label.pkl`` class_ids (N,) int, bboxes (N, 4) [y1, x1, y2, x2] int (x2/y2 exclusive),
+scales (N,) s = metric bbox diagonal, rotations (N, 3, 3), translations (N, 3) m, instance_ids, model_list;
+test/val add size (N, 3) unit-norm extents, poses (N, 4, 4) sRT, handle_visibility (N,). gts: image_path,
+gt_class_ids, gt_bboxes, gt_RTs (N, 4, 4) sRT, gt_scales (N, 3) unit-norm extents, handle_visibility.
+Every instance in a frame's mask is in its ``_meta.txt`` and label lists (same order), with >= 150 pixels.
+"""
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from .. import conventions as cv
+from . import appearance, scene
+
+LAYOUTS = ("real275", "camera25", "wild6d")
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Sizes: models per category per split, (scenes, frames per scene) per frame split, Wild6D videos."""
+
+    real_models: int
+    cam_models_train: int
+    cam_models_val: int
+    real_train: tuple[int, int]
+    real_test: tuple[int, int]
+    cam_train: tuple[int, int]
+    cam_val: tuple[int, int]
+    wild6d: tuple[int, int]  # videos per category, frames per video
+
+
+SCALES: dict[str, Scale] = {
+    "tiny": Scale(1, 1, 1, (1, 2), (1, 2), (1, 2), (1, 2), (1, 2)),
+    "small": Scale(2, 5, 2, (5, 30), (2, 20), (15, 10), (4, 10), (1, 8)),
+    "full": Scale(3, 60, 15, (7, 600), (6, 450), (2000, 10), (250, 10), (4, 100)),
+}
+
+_PNG = {"compress_level": 3}
+_SPLIT_SEEDS = {"real_train": 1, "real_test": 2, "cam_train": 3, "cam_val": 4, "wild6d": 5}
+
+
+# ------------------------------------------------------------------------------------------ file writers
+def write_png(path: Path, arr: np.ndarray) -> None:
+    """uint8 (h, w[, 3]) or uint16 (h, w) array -> PNG with fixed settings (deterministic bytes)."""
+    img = Image.fromarray(arr)
+    img.save(path, format="PNG", **_PNG)
+
+
+def write_pkl(path: Path, obj) -> None:
+    with open(path, "wb") as f:
+        pickle.dump(obj, f, protocol=2)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.9f}"
+
+
+def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Wavefront OBJ (v / f, 1-based) with 9 decimals."""
+    lines = ["# ivfc synth"]
+    lines += [f"v {_fmt(a)} {_fmt(b)} {_fmt(c)}" for a, b, c in vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def write_camera_model(root: Path, split: str, model: scene.Model) -> None:
+    """obj_models/<split>/<synset>/<id>/model.obj (z-flipped NOCS) + bbox.txt (file frame, max row, min row)."""
+    d = root / "obj_models" / split / cv.SYNSETS[model.category] / model.name
+    d.mkdir(parents=True, exist_ok=True)
+    v = np.asarray(model.mesh.vertices) * np.array([1.0, 1.0, -1.0])
+    write_obj(d / "model.obj", v, np.asarray(model.mesh.faces)[:, ::-1])
+    bb = np.stack([v.max(0), v.min(0)])
+    (d / "bbox.txt").write_text("\n".join(" ".join(_fmt(x) for x in row) for row in bb) + "\n")
+
+
+def write_real_model(root: Path, split: str, model: scene.Model) -> None:
+    """obj_models/<split>/<name>.obj (metric, centred, canonical) + <name>.txt (3 metric extents)."""
+    d = root / "obj_models" / split
+    d.mkdir(parents=True, exist_ok=True)
+    v = np.asarray(model.mesh.vertices) * model.diagonal
+    write_obj(d / f"{model.name}.obj", v, np.asarray(model.mesh.faces))
+    ext = v.max(0) - v.min(0)
+    (d / f"{model.name}.txt").write_text(" ".join(_fmt(x) for x in ext) + "\n")
+
+
+# ------------------------------------------------------------------------------------------ models
+def make_models(seed: int, sc: Scale, layouts) -> dict[str, list[scene.Model]]:
+    """Model pools per split: 'real_train', 'real_test' (REAL names), 'train', 'val' (CAMERA ids)."""
+    pools: dict[str, list[scene.Model]] = {}
+    if "real275" in layouts or "wild6d" in layouts:
+        rng = np.random.default_rng([seed, 10])
+        counter = {c: 0 for c in cv.CATEGORIES}
+        for split in ("real_train", "real_test"):
+            pools[split] = []
+            for _ in range(sc.real_models):
+                for cat in cv.CATEGORIES:
+                    counter[cat] += 1
+                    m = scene.make_model(cat, rng, index=counter[cat])
+                    m.key = f"{split}/{m.name}"
+                    pools[split].append(m)
+    if "camera25" in layouts:
+        rng = np.random.default_rng([seed, 11])
+        for split, n in (("train", sc.cam_models_train), ("val", sc.cam_models_val)):
+            pools[split] = []
+            for _ in range(n):
+                for cat in cv.CATEGORIES:
+                    mid = rng.bytes(16).hex()
+                    m = scene.make_model(cat, rng, name=mid)
+                    m.key = f"{split}/{mid}"
+                    pools[split].append(m)
+    return pools
+
+
+# ------------------------------------------------------------------------------------------ frames
+def _scene_objects(pool: list[scene.Model], rng: np.random.Generator, bg, fixed_size: bool, n_max: int = 6):
+    """1..n_max distinct models of the pool placed on the table; REAL models keep their metric size, CAMERA
+    models get a size jitter of +-15 %."""
+    n = int(rng.integers(1, n_max + 1))
+    idx = rng.choice(len(pool), size=min(n, len(pool)), replace=False)
+    models = [pool[int(i)] for i in idx]
+    scales = [m.diagonal * (1.0 if fixed_size else rng.uniform(0.85, 1.15)) for m in models]
+    return scene.place_on_table(models, scales, bg, rng)
+
+
+def _depth_noise(depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Metres (h, w) -> uint16 mm with sigma 1 mm noise, 0.2 % random holes and dropped depth edges."""
+    valid = depth_m > 0
+    mm = depth_m * 1000.0 + rng.normal(0.0, 1.0, depth_m.shape)
+    jump = np.zeros_like(valid)
+    dz = np.abs(np.diff(depth_m, axis=1)) > 0.03
+    jump[:, 1:] |= dz
+    jump[:, :-1] |= dz
+    drop = (jump & (rng.random(depth_m.shape) < 0.5)) | (rng.random(depth_m.shape) < 0.002)
+    mm[~valid | drop] = 0
+    return np.clip(np.rint(mm), 0, 65535).astype(np.uint16)
+
+
+def _label(fd: scene.FrameData, names: list[str], test: bool) -> dict:
+    ins = fd.instances
+    lab = {
+        "class_ids": np.array([i.placed.model.class_id for i in ins], dtype=np.int32),
+        "bboxes": np.array([cv.bbox_xyxy_to_yxyx(i.bbox_xyxy) for i in ins], dtype=np.int32).reshape(-1, 4),
+        "scales": np.array([i.s for i in ins], dtype=np.float32),
+        "rotations": np.array([i.R for i in ins], dtype=np.float32).reshape(-1, 3, 3),
+        "translations": np.array([i.t for i in ins], dtype=np.float32).reshape(-1, 3),
+        "instance_ids": [int(i.placed.inst_id) for i in ins],
+        "model_list": list(names),
+    }
+    if test:
+        lab["size"] = np.array([cv.nocs_extents(i.placed.model.mesh.vertices) for i in ins],
+                               dtype=np.float32).reshape(-1, 3)
+        lab["poses"] = np.array([cv.sRT_matrix(i.s, i.R, i.t) for i in ins], dtype=np.float32).reshape(-1, 4, 4)
+        lab["handle_visibility"] = np.array([int(i.handle_visible) for i in ins], dtype=np.int32)
+    return lab
+
+
+def _gts(fd: scene.FrameData, image_path: str) -> dict:
+    ins = fd.instances
+    return {
+        "image_path": image_path,
+        "gt_class_ids": np.array([i.placed.model.class_id for i in ins], dtype=np.int32),
+        "gt_bboxes": np.array([cv.bbox_xyxy_to_yxyx(i.bbox_xyxy) for i in ins], dtype=np.int32).reshape(-1, 4),
+        "gt_RTs": np.array([cv.sRT_matrix(i.s, i.R, i.t) for i in ins], dtype=np.float64).reshape(-1, 4, 4),
+        "gt_scales": np.array([cv.nocs_extents(i.placed.model.mesh.vertices) for i in ins],
+                              dtype=np.float64).reshape(-1, 3),
+        "handle_visibility": np.array([int(i.handle_visible) for i in ins], dtype=np.int32),
+    }
+
+
+def _write_nocs_frame(prefix: Path, fd: scene.FrameData, depth_png: np.ndarray, meta_lines: list[str],
+                      label: dict) -> None:
+    write_png(Path(f"{prefix}_color.png"), fd.rgb)
+    write_png(Path(f"{prefix}_depth.png"), depth_png)
+    m = np.clip(fd.inst, 0, 255).astype(np.uint8)
+    write_png(Path(f"{prefix}_mask.png"), np.repeat(m[..., None], 3, axis=2))
+    write_png(Path(f"{prefix}_coord.png"), cv.encode_coord(fd.coords, fd.inst != cv.MASK_BACKGROUND))
+    Path(f"{prefix}_meta.txt").write_text("".join(line + "\n" for line in meta_lines))
+    write_pkl(Path(f"{prefix}_label.pkl"), label)
+
+
+class Writer:
+    """Renders and writes the frames of the requested layouts, one frame at a time in a fixed order."""
+
+    def __init__(self, root: Path, seed: int, sc: Scale, pools: dict, progress=None):
+        from ..render.core import Renderer
+
+        self.root, self.seed, self.sc, self.pools = Path(root), int(seed), sc, pools
+        self.renderer = Renderer(*cv.NOCS_IMAGE_SIZE)
+        self.progress = progress
+        self._bg = 0
+
+    def _tick(self):
+        if self.progress is not None:
+            self.progress.update(1)
+
+    def _background(self, rng):
+        self._bg += 1
+        return scene.make_background(self.renderer, f"bg/{self._bg}", rng)
+
+    def _nocs_split(self, kind: str, split: str, pool_name: str, n_scenes: int, n_frames: int) -> None:
+        real = kind == "real"
+        K = cv.REAL275_K if real else cv.CAMERA25_K
+        test = split in ("test", "val")
+        sid = _SPLIT_SEEDS[("real_" if real else "cam_") + split]
+        self.renderer.resize(*cv.NOCS_IMAGE_SIZE)
+        for si in range(n_scenes):
+            rng = np.random.default_rng([self.seed, sid, si])
+            bg = self._background(rng)
+            placed = _scene_objects(self.pools[pool_name], rng, bg, fixed_size=real)
+            lights, ambient = appearance.sample_lights(rng)
+            if real:
+                sdir = self.root / "Real" / split / f"scene_{si + 1}"
+            else:
+                sdir = self.root / "CAMERA" / split / f"{si:05d}"
+            sdir.mkdir(parents=True, exist_ok=True)
+            for fi in range(n_frames):
+                R_cw, c = scene.sample_camera(placed, K, *cv.NOCS_IMAGE_SIZE, rng)
+                fd = scene.render_frame(self.renderer, placed, bg, lights, ambient, R_cw, c, K, rng)
+                ms = [i.placed.model for i in fd.instances]
+                if real:
+                    meta = [f"{i.placed.inst_id} {m.class_id} {m.name}" for i, m in zip(fd.instances, ms)]
+                    depth_png = _depth_noise(fd.depth, rng)
+                else:
+                    meta = [f"{i.placed.inst_id} {m.class_id} {cv.SYNSETS[m.category]} {m.name}"
+                            for i, m in zip(fd.instances, ms)]
+                    depth_png = cv.encode_camera_depth(np.clip(np.rint(fd.depth * 1000), 0, 65535))
+                _write_nocs_frame(sdir / f"{fi:04d}", fd, depth_png, meta, _label(fd, [m.name for m in ms], test))
+                if test:
+                    gdir = self.root / "gts" / ("real_test" if real else "val")
+                    gdir.mkdir(parents=True, exist_ok=True)
+                    if real:
+                        name = f"results_real_test_scene_{si + 1}_{fi:04d}.pkl"
+                        image_path = f"data/real/test/scene_{si + 1}/{fi:04d}"
+                    else:
+                        name = f"results_val_{si:05d}_{fi:04d}.pkl"
+                        image_path = f"data/camera/val/{si:05d}/{fi:04d}"
+                    write_pkl(gdir / name, _gts(fd, image_path))
+                self._tick()
+
+    def real275(self) -> None:
+        self._nocs_split("real", "train", "real_train", *self.sc.real_train)
+        self._nocs_split("real", "test", "real_test", *self.sc.real_test)
+
+    def camera25(self) -> None:
+        self._nocs_split("camera", "train", "train", *self.sc.cam_train)
+        self._nocs_split("camera", "val", "val", *self.sc.cam_val)
+
+    def wild6d(self) -> None:
+        n_videos, n_frames = self.sc.wild6d
+        w, h = cv.WILD6D_IMAGE_SIZE
+        self.renderer.resize(w, h)
+        base = self.root / "Wild6D"
+        for ci, cat in enumerate(cv.WILD6D_CATEGORIES):
+            pool = [m for m in self.pools["real_test"] if m.category == cat]
+            lines = []
+            for vi in range(n_videos):
+                rng = np.random.default_rng([self.seed, _SPLIT_SEEDS["wild6d"], ci, vi])
+                seq, obj = f"{vi + 1:04d}", "1"
+                model = pool[vi % len(pool)]
+                bg = self._background(rng)
+                placed = scene.place_on_table([model], [model.diagonal], bg, rng, cluster=0.05)
+                lights, ambient = appearance.sample_lights(rng)
+                f = rng.uniform(560.0, 620.0)
+                K = np.array([[f, 0, w / 2 + rng.normal(0, 2)], [0, f, h / 2 + rng.normal(0, 2)], [0, 0, 1.0]])
+                vdir = base / "test_set" / cat / seq / obj
+                (vdir / "images").mkdir(parents=True, exist_ok=True)
+                (vdir / "metadata").write_text(json.dumps({"K": [float(x) for x in K.T.ravel()], "w": w, "h": h,
+                                                           "fps": 30}))
+                mirror = (ci + vi) % 2 == 1
+                az0, sweep = rng.uniform(0, 2 * np.pi), rng.uniform(np.pi / 2, np.pi)
+                dist, el0 = rng.uniform(0.35, 0.7), rng.uniform(20, 55)
+                anns = []
+                target = placed[0].pos.copy()
+                for fi in range(n_frames):
+                    a = fi / max(n_frames - 1, 1)
+                    R_cw, c = scene.camera_at(target, dist * (1 + 0.1 * np.sin(3 * a)),
+                                              np.radians(el0 + 10 * np.sin(2 * np.pi * a)), az0 + sweep * a,
+                                              np.radians(rng.normal(0, 3)))
+                    fd = scene.render_frame(self.renderer, placed, bg, lights, ambient, R_cw, c, K, rng)
+                    n = f"{fi:04d}"
+                    img = vdir / "images"
+                    Image.fromarray(fd.rgb).save(img / f"{n}.jpg", format="JPEG", quality=90)
+                    msk = np.where(fd.inst != cv.MASK_BACKGROUND, 255, 0).astype(np.uint8)
+                    write_png(img / f"{n}-mask.png", np.repeat(msk[..., None], 3, axis=2))
+                    write_png(img / f"{n}-depth.png", _depth_noise(fd.depth, rng))
+                    lines.append(f"test_set/{cat}/{seq}/{obj}/rgbd/{n}.jpg")
+                    p = placed[0]
+                    s, R, t = scene.object_pose(p, R_cw, c)
+                    R_st = R.copy()
+                    if mirror:
+                        R_st[:, 2] *= -1
+                    anns.append({"name": model.name, "class_id": model.class_id, "rotation": R_st,
+                                 "translation": np.asarray(t, dtype=np.float64),
+                                 "size": s * cv.nocs_extents(model.mesh.vertices)})
+                    self._tick()
+                pdir = base / "pkl_annotations" / cat
+                pdir.mkdir(parents=True, exist_ok=True)
+                write_pkl(pdir / f"{cat}-{seq}-{obj}.pkl", {"annotations": anns})
+            (base / "test_set").mkdir(parents=True, exist_ok=True)
+            (base / "test_set" / f"test_list_{cat}.txt").write_text("".join(x + "\n" for x in lines))
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def n_frames(sc: Scale, layouts) -> int:
+    """Total frames a run writes (for the progress bar)."""
+    n = 0
+    if "real275" in layouts:
+        n += sc.real_train[0] * sc.real_train[1] + sc.real_test[0] * sc.real_test[1]
+    if "camera25" in layouts:
+        n += sc.cam_train[0] * sc.cam_train[1] + sc.cam_val[0] * sc.cam_val[1]
+    if "wild6d" in layouts:
+        n += len(cv.WILD6D_CATEGORIES) * sc.wild6d[0] * sc.wild6d[1]
+    return n
+
+
+def generate(root: Path, scale: str, seed: int, layouts, progress=None) -> dict:
+    """Write meshes and frames of ``layouts`` under ``root`` (an existing, empty directory)."""
+    sc = SCALES[scale]
+    root = Path(root)
+    pools = make_models(seed, sc, layouts)
+    for split in ("real_train", "real_test"):
+        if split in pools and ("real275" in layouts or split == "real_test"):
+            for m in pools[split]:
+                write_real_model(root, split, m)
+    for split in ("train", "val"):
+        for m in pools.get(split, []):
+            write_camera_model(root, split, m)
+    w = Writer(root, seed, sc, pools, progress)
+    try:
+        for name in LAYOUTS:
+            if name in layouts:
+                getattr(w, name)()
+    finally:
+        w.close()
+    return {"frames": n_frames(sc, layouts), "models": sum(len(v) for v in pools.values())}
