@@ -87,14 +87,15 @@ def write_exr(path: str | os.PathLike | None, channels: dict[str, np.ndarray], m
 
 
 def read_exr(src: str | os.PathLike | bytes | bytearray | memoryview,
-             stored_dtype: bool = False) -> tuple[dict[str, np.ndarray], dict]:
+             stored_dtype: bool = False, label: str | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """An EXR file path or its bytes -> (channels name -> (h, w) float32, meta dict from the ``ivfc`` attribute).
 
     ``stored_dtype=True`` keeps each channel's stored type (float16/float32/uint32) instead of float32.
-    A file without the ``ivfc`` attribute gives meta ``{}``; anything unreadable raises :class:`ExrError`.
+    A file without the ``ivfc`` attribute gives meta ``{}``; anything unreadable raises :class:`ExrError`
+    (its message starts with ``label``, default the path or '<exr bytes>').
     """
     if isinstance(src, (bytes, bytearray, memoryview)):
-        label, data = "<exr bytes>", bytes(src)
+        label, data = label or "<exr bytes>", bytes(src)
     else:
         label = str(src)
         try:
@@ -120,10 +121,13 @@ def read_exr(src: str | os.PathLike | bytes | bytearray | memoryview,
     return chans, meta
 
 
-def read_exr_meta(src: str | os.PathLike | bytes) -> tuple[dict, dict]:
+def read_exr_meta(src: str | os.PathLike | bytes, label: str | None = None) -> tuple[dict, dict]:
     """Header only: (header dict as the OpenEXR binding gives it, meta dict). Cheap; no pixel decode."""
     if isinstance(src, (bytes, bytearray, memoryview)):
-        label, stream = "<exr bytes>", io.BytesIO(bytes(src))
+        label = label or "<exr bytes>"
+        if bytes(src[:4]) != b"\x76\x2f\x31\x01":
+            raise ExrError(f"{label}: not an OpenEXR file (bad magic number)")
+        stream = io.BytesIO(bytes(src))
     else:
         label = str(src)
         try:

@@ -42,14 +42,16 @@ class Sample:
     meta: dict
 
 
-def ball_coords(radius: float, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray, size: int):
-    """Amodal (coords (size, size, 3) float32 NOCS, mask bool) of the sphere |p| = radius at pose (s, R, t).
+def ball_coords(radius: float, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int,
+                height: int | None = None):
+    """Amodal (coords (h, w, 3) float32 NOCS, mask bool) of the sphere |p| = radius at pose (s, R, t); h = w if
+    height is None.
 
     Ray X = λ d (d_z = 1) in NOCS: p = o + λ e with o = -R^T t / s, e = R^T d / s; nearest root of |p|^2 = r^2.
     """
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).reshape(3)
-    d = cv.pixel_rays(K, size, size)
+    d = cv.pixel_rays(K, width, width if height is None else height)
     o = -(R.T @ t) / s
     e = d @ R / s
     a = np.einsum("...i,...i", e, e)

@@ -60,6 +60,8 @@ class RenderConfig:
     shard_index: int = 0
     resume: bool = False
     progress: bool = True
+    reader_skipped: list = field(default_factory=list)
+    """(path, reason[, kind]) dropped by the dataset reader before rendering; reported in the manifest."""
 
     def invariant(self, n_items: int, priors_hash: str) -> dict:
         """The parameters that determine the output bytes (not workers, partition or resume)."""
@@ -133,7 +135,7 @@ class Worker:
 
     def model_key(self, inst: Instance) -> tuple[str | None, str | None]:
         """(cache key, skip reason) of an instance model; (None, None) when it has no model (Wild6D)."""
-        if inst.model_path is None:
+        if inst.model_path is None or inst.model_kind == "none":
             return None, None
         from ..meshio import load_nocs_mesh
 
@@ -166,8 +168,7 @@ class Worker:
         out = []
         try:
             color = read_color(frame.color_path)
-            kind = "binary" if frame.dataset == "wild6d" else "ids"
-            ids = read_mask(frame.mask_path, kind)
+            ids = read_mask(frame.mask_path, getattr(frame, "mask_kind", "ids"))
             if ids.shape != color.shape[:2]:
                 raise DatasetError(frame.mask_path, f"mask {ids.shape} and colour {color.shape[:2]} differ in size")
         except (DatasetError, OSError, ValueError) as e:
@@ -182,7 +183,7 @@ class Worker:
             reason = reason or creason
             if reason is None:
                 try:
-                    visible = ids == (1 if frame.dataset == "wild6d" else inst.instance_id)
+                    visible = ids == inst.instance_id
                     sample = render_instance(self.backend, frame, inst, color, visible, self.params, mkey, ckey)
                 except ValueError as e:  # e.g. an empty bbox
                     reason = f"{frame.frame} #{inst.index}: {e}"
@@ -418,6 +419,8 @@ def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, n_shards: int, mine
         "totals": {"instances": inv["items"], "shards": n_shards, "samples": sum(s["samples"] for s in shards),
                    "skipped": len(skipped)},
         "skipped": skipped,
+        "reader_skipped": [{"path": str(sk[0]), "reason": str(sk[1]), "kind": getattr(sk, "kind", "error")}
+                           for sk in cfg.reader_skipped],
         "complete": complete,
     }
     if complete:

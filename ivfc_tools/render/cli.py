@@ -1,0 +1,142 @@
+"""Commands ``ivfc render``, ``ivfc inspect``, ``ivfc preview``, ``ivfc export``: parse options, call one function."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from .. import conventions as cv
+from .backends import BACKENDS
+
+
+def _open_frames(dataset, root, split, cache_dir, mug_meta):
+    """(frames, reader skips) of a split; ClickException with the reader's one-line message on failure."""
+    from .datasets import DatasetError, open_dataset
+
+    try:
+        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
+        frames = list(ds.frames())
+    except DatasetError as e:
+        raise click.ClickException(str(e)) from None
+    return frames, list(ds.skipped)
+
+
+_dataset_opts = [
+    click.option("--dataset", type=click.Choice(cv.DATASETS), required=True),
+    click.option("--root", type=click.Path(exists=True, file_okay=False), required=True, help="dataset root"),
+    click.option("--split", required=True),
+    click.option("--priors", type=click.Path(file_okay=False), required=True, help="output of ivfc build-prior"),
+    click.option("--cache-dir", type=click.Path(file_okay=False), default=None, help="derived labels cache"),
+    click.option("--mug-meta", type=click.Path(exists=True, dir_okay=False), default=None,
+                 help="SPD mug_meta.pkl: mugs in SPD's re-centred frame"),
+]
+
+
+def _with(opts):
+    def deco(f):
+        for o in reversed(opts):
+            f = o(f)
+        return f
+
+    return deco
+
+
+@click.command("render")
+@_with(_dataset_opts)
+@click.option("--out", type=click.Path(file_okay=False), required=True)
+@click.option("--backend", type=click.Choice(BACKENDS), default="egl", show_default=True)
+@click.option("--workers", type=click.IntRange(1), default=1, show_default=True)
+@click.option("--map-size", type=click.IntRange(8), default=128, show_default=True)
+@click.option("--rgb-size", type=click.IntRange(8), default=256, show_default=True)
+@click.option("--pad", type=click.FloatRange(min=0.1), default=2.0, show_default=True)
+@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
+@click.option("--half", is_flag=True, help="store coordinate channels as half floats")
+@click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True)
+@click.option("--num-shards", type=click.IntRange(1), default=1, show_default=True, help="partitions (array jobs)")
+@click.option("--shard-index", type=click.IntRange(0), default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="re-render only missing/incomplete shards")
+def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, workers, map_size, rgb_size, pad,
+           ball_radius, half, shard_size, num_shards, shard_index, resume):
+    """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
+    from .maps import MapParams
+    from .pipeline import RenderConfig, RenderError, run_render
+
+    if shard_index >= num_shards:
+        raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta)
+    cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
+                       backend=backend, workers=workers,
+                       params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
+                       num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips)
+    try:
+        res = run_render(frames, cfg)
+    except RenderError as e:
+        raise click.ClickException(str(e)) from None
+    for sk in res.skipped:
+        click.echo(f"skipped {sk['key']}: {sk['reason']}", err=True)
+    click.echo(f"{res.samples} samples in {len(res.shards_rendered)} new shards ({len(res.shards_kept)} kept) "
+               f"in {res.seconds:.1f} s = {res.rate:.1f} instances/s; {len(res.skipped)} skipped; "
+               f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}")
+
+
+@click.command("inspect")
+@click.argument("path", type=click.Path(exists=True))
+@click.option("--json", "as_json", is_flag=True, help="machine-readable output")
+def inspect(path, as_json):
+    """Show header, channels, dtypes, value ranges, coverage and metadata of an EXR, a shard or a render folder."""
+    from .inspect import format_report, inspect_path
+
+    try:
+        rep = inspect_path(path)
+    except ValueError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(json.dumps(rep, indent=1, default=str) if as_json else format_report(rep))
+
+
+@click.command("preview")
+@click.argument("path", type=click.Path(exists=True))
+@click.option("--out", type=click.Path(dir_okay=False), required=True)
+@click.option("--n", type=click.IntRange(1), default=16, show_default=True)
+def preview(path, out, n):
+    """Contact sheet, one row per sample: RGB | NOCS | IVFC | Ball | masks."""
+    from .exr import ExrError
+    from .preview import contact_sheet
+    from .shards import ShardError
+
+    try:
+        rows = contact_sheet(path, out, n)
+    except (ValueError, ExrError, ShardError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"{rows} samples -> {out}")
+
+
+@click.command("export")
+@click.option("--format", "fmt", type=click.Choice(["givepose"]), default="givepose", show_default=True)
+@_with(_dataset_opts)
+@click.option("--out", type=click.Path(file_okay=False), required=True)
+@click.option("--maps", default="ivfc", show_default=True, help="comma list of ivfc,nocs,ball")
+@click.option("--backend", type=click.Choice(BACKENDS), default="egl", show_default=True)
+@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
+def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, backend, ball_radius):
+    """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
+    from .export import MAP_DIRS, export_givepose
+    from .maps import MapParams
+    from .pipeline import RenderError, Worker, load_consensus
+
+    wanted = [m.strip() for m in maps.split(",") if m.strip()]
+    bad = [m for m in wanted if m not in MAP_DIRS]
+    if bad or not wanted:
+        raise click.BadParameter(f"unknown map(s) {', '.join(bad) or '(none)'}; use ivfc,nocs,ball", param_hint="--maps")
+    frames, _ = _open_frames(dataset, root, split, cache_dir, mug_meta)
+    try:
+        for c in sorted({i.category for f in frames for i in f.instances}):
+            load_consensus(Path(priors), c)
+        w = Worker(backend, MapParams(map_size=16), Path(priors))
+        written, skipped = export_givepose(frames, root, w, out, wanted, ball_radius)
+        w.close()
+    except (RenderError, OSError) as e:
+        raise click.ClickException(str(e)) from None
+    for key, reason in skipped:
+        click.echo(f"skipped {key}: {reason}", err=True)
+    click.echo(f"{len(written)} PNGs under {out}; {len(skipped)} skipped")

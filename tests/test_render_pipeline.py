@@ -1,0 +1,225 @@
+"""ivfc render end to end: shard format, determinism over workers/partitions, resume, bad input."""
+import errno
+import json
+import os
+import shutil
+import subprocess
+import tarfile
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from ivfc_tools import conventions as cv
+from ivfc_tools.render import shards as shards_mod
+from ivfc_tools.render.fixtures import make_scenes
+from ivfc_tools.render.maps import MapParams
+from ivfc_tools.render.pipeline import RenderConfig, RenderError, run_render
+from ivfc_tools.render.shards import decode_members, read_shard, sha256_file
+
+PARAMS = MapParams(map_size=48, rgb_size=64)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipe")
+    frames = make_scenes(root, n_frames=5, per_frame=3, seed=7)
+    return root, frames
+
+
+def _cfg(root, out, **kw):
+    kw.setdefault("backend", "raycast")
+    kw.setdefault("shard_size", 4)
+    return RenderConfig(dataset="real275", split="test", root=str(root), priors=root / "PRIORS", out=out,
+                        params=kw.pop("params", PARAMS), progress=False, **kw)
+
+
+def _tree(out):
+    return {p.name: sha256_file(p) for p in sorted(out.glob("*.tar"))}
+
+
+def test_shards_manifest_and_webdataset(data, tmp_path):
+    root, frames = data
+    n_inst = sum(len(f.instances) for f in frames)
+    res = run_render(frames, _cfg(root, tmp_path / "o"))
+    out = tmp_path / "o"
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["complete"] and man["totals"]["instances"] == n_inst
+    assert man["totals"]["samples"] == n_inst - len(man["skipped"]) == res.samples
+    assert len(man["shards"]) == -(-n_inst // 4)
+    for s in man["shards"]:
+        assert sha256_file(out / s["name"]) == s["sha256"]
+    for k in ("dataset", "split", "root", "priors_hash", "backend", "parameters", "versions"):
+        assert k in man
+    # the webdataset package reads the shards unmodified (EXR via our decoder)
+    import webdataset as wds
+
+    from ivfc_tools.render.exr import read_exr
+
+    def exr_decoder(key, data):
+        return read_exr(data) if key.endswith(".exr") else None
+
+    urls = [str(out / s["name"]) for s in man["shards"]]
+    ds = wds.WebDataset(urls, shardshuffle=False).decode(exr_decoder, "rgb8")
+    got = list(ds)
+    assert len(got) == man["totals"]["samples"]
+    smp = got[0]
+    ch, meta = smp["maps.exr"]
+    assert smp["json"]["key"] == smp["__key__"] == meta["key"]
+    assert smp["rgb.png"].shape == (64, 64, 3)
+    assert set(ch) == {c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]} | set(cv.MASK_CHANNELS) | {"depth.Z"}
+    # tar headers are fixed and members sorted
+    with tarfile.open(urls[0]) as tar:
+        names = tar.getnames()
+        assert names == sorted(names)
+        assert all(m.mtime == 0 and m.uid == 0 and m.mode == 0o644 and m.uname == "" for m in tar.getmembers())
+    # a lone EXR is readable by the apt exrheader and self-describing
+    if shutil.which("exrheader"):
+        p = tmp_path / "one.exr"
+        p.write_bytes(read_shard(urls[0])[0][1][cv.MEMBER_MAPS])
+        r = subprocess.run(["exrheader", str(p)], capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0 and "ivfc (type string)" in r.stdout
+
+
+def test_partition_union_equals_single_run_and_resume(data, tmp_path):
+    root, frames = data
+    run_render(frames, _cfg(root, tmp_path / "single"))
+    single = _tree(tmp_path / "single")
+    part = tmp_path / "part"
+    r0 = run_render(frames, _cfg(root, part, num_shards=2, shard_index=0))
+    assert r0.manifest_path.name == "manifest.part-0-of-2.json" and not (part / "manifest.json").exists()
+    run_render(frames, _cfg(root, part, num_shards=2, shard_index=1))
+    assert _tree(part) == single
+    man_s = json.loads((tmp_path / "single" / "manifest.json").read_text())
+    man_p = json.loads((part / "manifest.json").read_text())
+    assert man_p == man_s
+    # simulated crash: the last shard is gone and a half-written temp shard is left behind
+    names = sorted(single)
+    (part / names[-1]).unlink()
+    (part / (names[-1] + ".tmp")).write_bytes(b"partial")
+    (part / "manifest.json").unlink()
+    before = {n: (os.stat(part / n).st_mtime_ns, sha256_file(part / n)) for n in names[:-1]}
+    res = run_render(frames, _cfg(root, part, resume=True))
+    assert res.shards_rendered == [names[-1]] and sorted(res.shards_kept) == names[:-1]
+    assert {n: (os.stat(part / n).st_mtime_ns, sha256_file(part / n)) for n in names[:-1]} == before
+    assert _tree(part) == single and not list(part.glob("*.tmp"))
+    assert json.loads((part / "manifest.json").read_text()) == man_s
+    # without --resume an existing render is never overwritten
+    with pytest.raises(RenderError, match="--resume"):
+        run_render(frames, _cfg(root, part))
+    with pytest.raises(RenderError, match="other parameters"):
+        run_render(frames, _cfg(root, part, resume=True, params=MapParams(map_size=32, rgb_size=64)))
+
+
+def test_workers_1_and_2_identical_with_egl(data, tmp_path):
+    root, frames = data
+    a = run_render(frames, _cfg(root, tmp_path / "w1", backend="egl", workers=1, shard_size=6))
+    b = run_render(frames, _cfg(root, tmp_path / "w2", backend="egl", workers=2, shard_size=6))
+    assert a.samples == b.samples > 0
+    assert _tree(tmp_path / "w1") == _tree(tmp_path / "w2")
+
+
+def test_bad_inputs(data, tmp_path, monkeypatch):
+    root, frames = data
+    # missing priors for a category: nothing can be rendered for it -> clear error before anything is written
+    pri = tmp_path / "pri"
+    shutil.copytree(root / "PRIORS", pri)
+    shutil.rmtree(pri / "mug")
+    cfg = _cfg(root, tmp_path / "np")
+    cfg.priors = pri
+    with pytest.raises(RenderError, match=r"mug.*consensus"):
+        run_render(frames, cfg)
+    assert not list((tmp_path / "np").glob("*.tar"))
+    # a missing model file and a corrupt frame: those instances are skipped with reasons, the rest rendered
+    import copy
+
+    fr = copy.deepcopy(frames)
+    fr[0].instances[0].model_path = root / "models" / "gone.obj"
+    bad_color = tmp_path / "bad_color.png"
+    bad_color.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 40)
+    fr[1].color_path = bad_color
+    res = run_render(fr, _cfg(root, tmp_path / "sk"))
+    reasons = {s["key"]: s["reason"] for s in res.skipped}
+    n_bad = 1 + len(fr[1].instances)
+    assert len(reasons) == n_bad
+    assert "gone.obj" in reasons[cv.sample_key(fr[0].frame, fr[0].instances[0].index)]
+    assert all("corrupt frame" in reasons[cv.sample_key(fr[1].frame, i.index)] and "bad_color.png" in
+               reasons[cv.sample_key(fr[1].frame, i.index)] for i in fr[1].instances)
+    man = json.loads((tmp_path / "sk" / "manifest.json").read_text())
+    assert man["totals"]["samples"] == sum(len(f.instances) for f in fr) - n_bad == res.samples
+    # full disk: the tar writer raises ENOSPC in the 2nd shard -> clear error, no partial shard, no manifest
+    calls = {"n": 0}
+    real_addfile = tarfile.TarFile.addfile
+
+    def addfile(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 16:  # 3 members per sample, 4 samples per shard: inside shard 1
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_addfile(self, *a, **k)
+
+    monkeypatch.setattr(tarfile.TarFile, "addfile", addfile)
+    with pytest.raises(RenderError, match="No space left"):
+        run_render(frames, _cfg(root, tmp_path / "full"))
+    done = sorted(p.name for p in (tmp_path / "full").glob("*.tar"))
+    assert done == ["real275-test-000000.tar"]  # the one finished before the failure, complete
+    monkeypatch.setattr(tarfile.TarFile, "addfile", real_addfile)
+    assert len(read_shard(tmp_path / "full" / done[0])) == 4
+    assert not list((tmp_path / "full").glob("*.tmp")) and not (tmp_path / "full" / "manifest.json").exists()
+
+
+def test_cli_commands(data, tmp_path):
+    from ivfc_tools.render.cli import export, inspect, preview
+
+    root, frames = data
+    run_render(frames, _cfg(root, tmp_path / "o"))
+    out = tmp_path / "o"
+    r = CliRunner().invoke(inspect, [str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert rep["samples"] == rep["manifest"]["totals"]["samples"] and all(s["matches_manifest"] for s in rep["shards"])
+    tar = sorted(out.glob("*.tar"))[0]
+    r = CliRunner().invoke(inspect, [str(tar)])
+    assert r.exit_code == 0 and "samples" in r.output
+    exr = tmp_path / "a.exr"
+    exr.write_bytes(read_shard(tar)[0][1][cv.MEMBER_MAPS])
+    r = CliRunner().invoke(inspect, [str(exr), "--json"])
+    rep = json.loads(r.output)
+    assert rep["channels"]["depth.Z"]["dtype"] == "float32" and rep["missing_channels"] == []
+    assert 0 < rep["channels"]["mask.ivfc"]["coverage"] < 1
+    bad = tmp_path / "bad.exr"
+    bad.write_bytes(b"nope")
+    r = CliRunner().invoke(inspect, [str(bad)])
+    assert r.exit_code != 0 and "bad.exr" in r.output
+    r = CliRunner().invoke(preview, [str(out), "--out", str(tmp_path / "sheet.png"), "--n", "3"])
+    assert r.exit_code == 0, r.output
+    from PIL import Image
+
+    im = np.asarray(Image.open(tmp_path / "sheet.png"))
+    assert im.shape[0] > 100 and im.shape[1] > 400 and im.std() > 10
+
+
+def test_export_givepose_pngs(data, tmp_path):
+    from PIL import Image
+
+    from ivfc_tools.render.export import export_givepose, export_png_path
+    from ivfc_tools.render.fixtures import fixture_consensus
+    from ivfc_tools.render.pipeline import Worker
+    from ivfc_tools.render.raycast import RaycastBackend
+
+    root, frames = data
+    w = Worker("raycast", MapParams(map_size=16), root / "PRIORS")
+    written, skipped = export_givepose(frames[:1], root, w, tmp_path / "gp", ("ivfc", "nocs", "ball"),
+                                       progress=False)
+    assert not skipped and len(written) == 3 * len(frames[0].instances)
+    f, inst = frames[0], frames[0].instances[0]
+    p = export_png_path(tmp_path / "gp", f, root, inst.index, "ivfc")
+    assert p == tmp_path / "gp" / "IVFC" / "scene_1" / f"{f.frame.split('/')[-1]}_coor_{inst.index}.png"
+    img = np.asarray(Image.open(p))
+    assert img.shape == (f.height, f.width, 3)
+    fg = img[..., 0] > 0
+    rc = RaycastBackend(f.width, f.height)
+    rc.add_mesh("c", fixture_consensus()[inst.category])
+    _, coords, mask = rc.object_coords("c", inst.s, inst.R, inst.t, f.K)
+    assert (fg != mask).mean() < 1e-4
+    dec = cv.decode_coord(img)[mask]
+    assert np.abs(dec - coords[mask]).max() <= 0.5 / 255 + 1e-6 + 1 / 255 * (coords[mask][:, 0] < -0.498).any()
