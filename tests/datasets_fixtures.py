@@ -210,6 +210,7 @@ def write_all(root: Path, renderer) -> Writer:
         w.real_model("train", n, c, float(rng.uniform(0.14, 0.22)))
     for c, n in real_test.items():
         w.real_model("test", n, c, float(rng.uniform(0.14, 0.22)))
+    w.real_model("train", "can_tiny", "can", 0.012)
     cam_ids = {c: f"{c}{i:02d}abc" for i, c in enumerate(cv.CATEGORIES)}
     for split in ("train", "val"):
         for c in cv.CATEGORIES:
@@ -227,11 +228,14 @@ def write_all(root: Path, renderer) -> Writer:
         objs = [(i, c, m, w.real_sizes[m], R, t) for i, c, m, _, R, t in objs]
         w.nocs_frame("real275", "train", f"scene_1/{k:04d}", objs)
     # an oversized instance (box > 600x440 -> the frame is dropped) and a tiny one (< 64 depth pixels)
-    R, t = _pose(rng, 0.0, 0.22)
-    w.nocs_frame("real275", "train", "scene_2/0000", [(1, "laptop", real_train["laptop"], 0.35, R, t)])
+    # (REAL275 models are metric: s is always the model's diagonal)
+    R, t = _pose(rng, 0.0, 0.1)
+    lap = real_train["laptop"]
+    w.nocs_frame("real275", "train", "scene_2/0000", [(1, "laptop", lap, w.real_sizes[lap], R, t)])
     objs = _scene(rng, ("bottle", "mug"), [real_train["bottle"], real_train["mug"]])
+    objs = [(i, c, m, w.real_sizes[m], R, t) for i, c, m, _, R, t in objs]
     R, t = _pose(rng, 0.1, 1.2)
-    objs.append((3, "can", real_train["can"], 0.012, R, t))
+    objs.append((3, "can", "can_tiny", 0.012, R, t))
     w.nocs_frame("real275", "train", "scene_2/0001", objs)
     # REAL275 test with gts (handle of the mug not visible in frame 0)
     for k, cats in enumerate([("mug", "bottle", "camera"), ("can", "mug")]):

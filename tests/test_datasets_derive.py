@@ -143,3 +143,30 @@ def test_derived_with_mug_meta_written_in_spd_mug_frame(unlabelled, tmp_path):
     assert np.linalg.norm(mug.t - (t - s * R @ shift)) < 0.003
     lab = read_label(cache / "Real" / "train" / "scene_1" / "0000_label.pkl")
     assert lab["mug_meta_applied"] is True
+
+
+def test_derivation_robust_to_depth_noise_and_outliers(tmp_path):
+    """Sensor-like depth: 2 mm noise and 5% of the pixels replaced by far background (mask bleeding)."""
+    from PIL import Image
+
+    _, truth = F.build()
+    root = F.copy_root(tmp_path / "data")
+    rng = np.random.default_rng(3)
+    scene = root / "Real" / "train" / "scene_1"
+    for p in scene.glob("*_label.pkl"):
+        p.unlink()
+    for p in scene.glob("*_depth.png"):
+        d = np.asarray(Image.open(p)).astype(np.float64)
+        valid = d > 0
+        d[valid] += rng.normal(0, 2.0, valid.sum())
+        d[valid & (rng.random(d.shape) < 0.05)] = 1500.0
+        Image.fromarray(np.clip(np.rint(d), 0, 65535).astype(np.uint16)).save(p)
+    errs = []
+    for fr in open_dataset("real275", root, "train", derive=True).frames():
+        if fr.frame.startswith("scene_1/"):
+            for inst in fr.instances:
+                errs.append(_errors(inst, *truth[("real275", "train", fr.frame)][inst.instance_id]))
+    errs = np.array(errs)
+    med = np.median(errs, axis=0)
+    print(f"\nnoisy depth, {len(errs)} instances: median rotation {med[0]:.3f} deg, translation {med[1]:.3f} mm")
+    assert len(errs) == 12 and med[0] < 1.0 and med[1] < 3.0 and errs[:, 0].max() < 3.0

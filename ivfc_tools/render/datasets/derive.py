@@ -33,10 +33,12 @@ class Alignment:
         return float(self.inliers.mean()) if self.inliers.size else 0.0
 
 
-def umeyama(p: np.ndarray, X: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+def umeyama(p: np.ndarray, X: np.ndarray, fixed_scale: float | None = None
+            ) -> tuple[float, np.ndarray, np.ndarray] | None:
     """Least-squares similarity X ≈ s R p + t (Umeyama 1991) of points p (n, 3) -> X (n, 3); None if degenerate.
 
     R is a proper rotation (det +1): a reflection in the SVD is removed by flipping the smallest singular axis.
+    ``fixed_scale``: s is known (e.g. a metric model's diagonal); only R, t are fitted.
     """
     p = np.asarray(p, dtype=np.float64)
     X = np.asarray(X, dtype=np.float64)
@@ -51,24 +53,26 @@ def umeyama(p: np.ndarray, X: np.ndarray) -> tuple[float, np.ndarray, np.ndarray
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         S[2, 2] = -1.0
     R = U @ S @ Vt
-    s = float(np.trace(np.diag(D) @ S) / var_p)
+    s = float(np.trace(np.diag(D) @ S) / var_p) if fixed_scale is None else float(fixed_scale)
     if not np.isfinite(s) or s <= 0:
         return None
     t = mx - s * R @ mp
     return s, R, t
 
 
-def _residuals(p, X, s, R, t) -> np.ndarray:
+def _residuals(p, X, s, R, t) -> np.ndarray:  # (n,) metres
     return np.linalg.norm(cv.to_camera(p, s, R, t) - X, axis=1)
 
 
 def align_similarity(p: np.ndarray, X: np.ndarray, *, threshold_m: float = 0.01, iterations: int = 200,
-                     refine_steps: int = 5, min_threshold_m: float = 0.002, seed: int = 0) -> Alignment | None:
+                     refine_steps: int = 5, min_threshold_m: float = 0.002, seed: int = 0,
+                     fixed_scale: float | None = None) -> Alignment | None:
     """Robust similarity from NOCS points p (n, 3) to camera points X (n, 3) metres; None if no consensus.
 
     RANSAC: ``iterations`` minimal 4-point Umeyama fits, inliers = residual < ``threshold_m``; the best
     consensus is refit, then ``refine_steps`` times the inlier set is recomputed with the threshold
     max(min_threshold_m, 3 * 1.4826 * MAD of the inlier residuals) and refit. Deterministic (``seed``).
+    ``fixed_scale``: fit only R, t with this s (see :func:`umeyama`).
     """
     p = np.asarray(p, dtype=np.float64)
     X = np.asarray(X, dtype=np.float64)
@@ -79,7 +83,7 @@ def align_similarity(p: np.ndarray, X: np.ndarray, *, threshold_m: float = 0.01,
     best, best_count = None, 0
     for _ in range(iterations):
         idx = rng.choice(n, 4, replace=False)
-        fit = umeyama(p[idx], X[idx])
+        fit = umeyama(p[idx], X[idx], fixed_scale)
         if fit is None:
             continue
         count = int((_residuals(p, X, *fit) < threshold_m).sum())
@@ -92,7 +96,7 @@ def align_similarity(p: np.ndarray, X: np.ndarray, *, threshold_m: float = 0.01,
     inl = _residuals(p, X, *best) < threshold_m
     fit = best
     for _ in range(refine_steps + 1):
-        new = umeyama(p[inl], X[inl])
+        new = umeyama(p[inl], X[inl], fixed_scale)
         if new is None:
             break
         fit = new
@@ -127,12 +131,14 @@ def instance_points(coord: np.ndarray, depth_mm: np.ndarray, ids: np.ndarray, in
 
 
 def derive_instance(coord, depth_mm, ids, instance_id, K, *, min_points: int = 64, min_inlier_fraction: float = 0.5,
-                    seed: int = 0) -> tuple[Alignment | None, str]:
-    """Derive one instance's pose; (alignment, '') or (None, reason) when it cannot be trusted."""
+                    seed: int = 0, fixed_scale: float | None = None) -> tuple[Alignment | None, str]:
+    """Derive one instance's pose; (alignment, '') or (None, reason) when it cannot be trusted.
+
+    fixed_scale: the known metric diagonal (REAL275 models are metric: s = ‖extents‖), else s is fitted."""
     p, X = instance_points(coord, depth_mm, ids, instance_id, K)
     if len(p) < min_points:
         return None, f"only {len(p)} pixels with both coord and depth (< {min_points})"
-    al = align_similarity(p, X, seed=seed)
+    al = align_similarity(p, X, seed=seed, fixed_scale=fixed_scale)
     if al is None:
         return None, "no RANSAC consensus between coord and depth"
     if al.inlier_fraction < min_inlier_fraction or al.inliers.sum() < min_points:

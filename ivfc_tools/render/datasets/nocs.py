@@ -10,7 +10,9 @@ Root layout (REFERENCE §2)::
 
 Labels per frame, first source found: the frame's SPD ``_label.pkl``; NOCS gts (test/val), matched to the
 mask instances; a cached label under ``cache_dir`` (same tree, e.g. ``cache/Real/train/scene_1/0000_label.pkl``);
-derivation from ``_coord.png`` + depth (``derive=True``; written to the cache when one is given).
+derivation from ``_coord.png`` + depth (``derive=True``; written to the cache when one is given): a
+RANSAC Umeyama similarity for CAMERA25; for REAL275, whose models are metric, s is fixed to the model's
+diagonal ‖extents‖ and only R, t are fitted (SPD uses PnP there for the same reason: depth noise).
 The dataset directory is never written to.
 
 Filters (as SPD), each recorded in ``Dataset.skipped``: a frame with any instance box wider than 600 or
@@ -221,8 +223,16 @@ class NocsDataset(Dataset):
             raise DatasetError(P["coord"], f"shape {coord.shape[:2]} differs from the mask {ids.shape}")
         rows, skipped = [], []
         for i in self._visible(meta, ids):
+            fixed = None
+            if self.spec.model_kind == "real":  # metric model: s is its diagonal, fit R, t only (SPD uses PnP)
+                _, epath = self.spec.model_files(self.root, self.split, meta[i][3], meta[i][2])
+                try:
+                    fixed = float(np.linalg.norm(read_extents_txt(epath)))
+                except DatasetError as e:
+                    skipped.append((i, f"{e} (needed for the metric scale)", "error"))
+                    continue
             al, why = dv.derive_instance(coord, depth, ids, i, self.spec.K, min_points=MIN_DEPTH_PIXELS,
-                                         seed=self.seed + i)
+                                         seed=self.seed + i, fixed_scale=fixed)
             if al is None:
                 skipped.append((i, why, "filter"))
                 continue
