@@ -1,0 +1,106 @@
+"""``ivfc train``, ``ivfc eval`` and ``ivfc experiment oracle``: thin click commands over trainer / evaluate /
+experiment."""
+from __future__ import annotations
+
+import click
+
+from .model import ORACLES, VARIANTS
+from .trainer import PRESETS
+
+_ERRORS = (ValueError, OSError)
+
+
+def _train_options(f):
+    opts = [
+        click.option("--preset", type=click.Choice(sorted(PRESETS)), default="cpu-small", show_default=True),
+        click.option("--epochs", type=click.IntRange(1), default=None, help="Epochs (default: the preset's)."),
+        click.option("--iters", type=click.IntRange(1), default=None, help="Total iterations (overrides --epochs)."),
+        click.option("--batch-size", type=click.IntRange(1), default=None),
+        click.option("--lr", type=float, default=None),
+        click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes."),
+        click.option("--seed", type=int, default=0, show_default=True),
+        click.option("--pretrained", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="Local timm/torchvision backbone state dict."),
+        click.option("--resume", is_flag=True, help="Continue the checkpoint in --out exactly."),
+        click.option("--quiet", is_flag=True, help="No progress bar."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+@click.command("train")
+@click.option("--shards", required=True, help="Training shards: a directory, glob, file or comma-separated list.")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="Run directory.")
+@click.option("--variant", type=click.Choice(VARIANTS), default="givepose", show_default=True,
+              help="Paper Tab. 5 row: givepose A0, no-nocs B0, no-ivfc B1, concat B2, cae C0, vit-ae C1, ball D0.")
+@click.option("--oracle", type=click.Choice([o for o in ORACLES if o]), default=None,
+              help="Train only the pose head on the ground-truth map (Fig. 4).")
+@_train_options
+def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, workers, seed, pretrained, resume,
+          quiet):
+    """Train GIVEPose on ivfc shards (checkpoints, log.jsonl and config.json in --out)."""
+    from .trainer import TrainConfig, train as run_train
+    try:
+        run = run_train(TrainConfig(shards=shards, out=out, preset=preset, variant=variant, oracle=oracle,
+                                    epochs=epochs, iters=iters, batch_size=batch_size, lr=lr, workers=workers,
+                                    seed=seed, pretrained=pretrained), progress=not quiet, resume=resume)
+    except _ERRORS as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"run: {run} (checkpoint.pt, log.jsonl, config.json)")
+
+
+@click.command("eval")
+@click.option("--checkpoint", type=click.Path(exists=True), default=None, help="Run directory or checkpoint.pt.")
+@click.option("--shards", default=None, help="Test shards (with --checkpoint).")
+@click.option("--results", "results_dir", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Evaluate the NOCS results pkls in this directory instead.")
+@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--untrained", is_flag=True, help="Evaluate the checkpoint's network at initialization.")
+@click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True)
+@click.option("--workers", type=click.IntRange(0), default=0, show_default=True)
+@click.option("--quiet", is_flag=True)
+def eval_(checkpoint, shards, results_dir, out, untrained, batch_size, workers, quiet):
+    """Evaluate a checkpoint on test shards (GT boxes, GT metric scale), or any NOCS results pkls (--results)."""
+    from .evaluate import evaluate_checkpoint, evaluate_dir
+    if (checkpoint is None) == (results_dir is None):
+        raise click.UsageError("give exactly one of --checkpoint (with --shards) or --results")
+    if checkpoint is not None and not shards:
+        raise click.UsageError("--checkpoint needs --shards")
+    try:
+        if checkpoint is not None:
+            m = evaluate_checkpoint(checkpoint, shards, out, untrained=untrained, batch_size=batch_size,
+                                    workers=workers, progress=not quiet)
+        else:
+            m = evaluate_dir(results_dir, out)
+    except _ERRORS as e:
+        raise click.ClickException(str(e)) from None
+    mean = m["scale_agnostic"]["mean"]
+    click.echo("  ".join(f"{k} {v:.1f}" for k, v in mean.items() if v is not None))
+    click.echo(f"report: {out}/metrics.md, metrics.json, curves.png")
+
+
+@click.group("experiment")
+def experiment():
+    """Experiments from the paper."""
+
+
+@experiment.command("oracle")
+@click.option("--shards", required=True, help="Training shards.")
+@click.option("--test", required=True, help="Test shards.")
+@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--maps", default="nocs,ivfc,ball", show_default=True, help="Comma-separated GT maps to compare.")
+@_train_options
+def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, workers, seed, pretrained, resume, quiet):
+    """Fig. 4: pose head alone on GT NOCS vs IVFC vs Ball maps, same budget; table and plot in --out."""
+    from .experiment import run_oracle
+    names = tuple(m.strip() for m in maps.split(",") if m.strip())
+    bad = [m for m in names if m not in ("nocs", "ivfc", "ball")]
+    if bad or not names:
+        raise click.BadParameter(f"unknown map(s) {bad}; use nocs, ivfc, ball", param_hint="--maps")
+    try:
+        run_oracle(shards, test, out, maps=names, progress=not quiet, preset=preset, epochs=epochs, iters=iters,
+                   batch_size=batch_size, lr=lr, workers=workers, seed=seed, resume=resume)
+    except _ERRORS as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"oracle comparison: {out}/oracle.md, oracle.png, oracle.json")

@@ -1,0 +1,129 @@
+"""Evaluate a trained GIVEPose checkpoint on test shards: NOCS results pkls per frame, then the NOCS/LaPose metrics.
+
+Every test instance is predicted from its ground-truth box (eval crop: bbox centre, side 1.5 max(w, h)); GT boxes
+act as the detections (pred_class_ids = GT class, pred_scores = 1, pred_bboxes = GT boxes), as with oracle ROIs.
+The model is scale-agnostic (it predicts R, t/s and the unit-norm size), so the results pkls use the GT metric
+scale s: ``pred_RTs = [s R | s (t/s)]``. The scale-agnostic metrics are unaffected by s; the absolute metrics are
+therefore "with GT scale" (a scale oracle), not comparable to numbers that estimate metric scale.
+
+Output ``OUT/results/results_<frame key>.pkl`` (frame key = frame path with '/' -> '_', prefixed by
+``<dataset>_<split>_`` when the shards mix several), ``OUT/metrics.json``, ``OUT/metrics.md``, ``OUT/curves.png``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from .. import conventions as cv
+from .data import ShardDataset, collate
+from .metrics import evaluate
+from .model import ModelConfig
+from .report import write_report
+from .results import load_results_dir, write_result
+from .trainer import build_model, load_checkpoint, pick_device, to_device
+
+GT_SCALE_NOTE = "absolute metrics use the GT metric scale (scale oracle); GT boxes as detections"
+
+
+@torch.no_grad()
+def predict(model, ds: ShardDataset, device, batch_size: int = 32, workers: int = 0, progress: bool = True):
+    """Per instance (meta dict, R (3, 3) egocentric, t_over_s (3,), size (3,) unit norm), in shard order."""
+    model.eval()
+    loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
+    out = []
+    for batch in tqdm(loader, total=-(-len(ds) // batch_size), desc="eval", unit="batch", disable=not progress):
+        pred = model(to_device(batch, device))
+        size = F.normalize(pred["size"].float(), dim=-1).cpu().double().numpy()
+        R = pred["R"].cpu().double().numpy()
+        ts = pred["t_over_s"].cpu().double().numpy()
+        for i, meta in enumerate(batch["meta"]):
+            out.append((meta, R[i], ts[i], size[i]))
+    return out
+
+
+def results_per_frame(preds) -> dict[str, dict]:
+    """Predictions -> frame key -> NOCS results dict (GT fields from the samples' JSON, ordered by label index)."""
+    groups: dict[tuple, list] = {}
+    for p in preds:
+        m = p[0]
+        groups.setdefault((m["dataset"], m.get("split", ""), m["frame"]), []).append(p)
+    prefix = len({k[:2] for k in groups}) > 1
+    out = {}
+    for (dataset, split, frame), items in sorted(groups.items()):
+        items.sort(key=lambda p: int(p[0]["index"]))
+        metas = [p[0] for p in items]
+        gt_RT = np.stack([cv.sRT_matrix(m["s"], np.array(m["R"]), np.array(m["t"])) for m in metas])
+        pred_RT = np.stack([cv.sRT_matrix(m["s"], R, ts * m["s"]) for m, R, ts, _ in items])
+        boxes = np.array([cv.bbox_xyxy_to_yxyx(m["bbox_xyxy"]) for m in metas], dtype=np.int64)
+        cls = np.array([int(m["class_id"]) for m in metas], dtype=np.int64)
+        key = frame.replace("/", "_")
+        if prefix:
+            key = f"{dataset}_{split}_{key}"
+        out[key] = {
+            "image_path": f"{dataset}/{split}/{frame}",
+            "gt_class_ids": cls, "gt_bboxes": boxes, "gt_RTs": gt_RT,
+            "gt_scales": np.array([m["size"] for m in metas], dtype=np.float64),
+            "gt_handle_visibility": np.array([int(bool(m.get("handle_visible", True))) for m in metas]),
+            "pred_class_ids": cls.copy(), "pred_bboxes": boxes.copy(), "pred_scores": np.ones(len(metas)),
+            "pred_RTs": pred_RT, "pred_scales": np.stack([p[3] for p in items]),
+        }
+    return out
+
+
+def evaluate_results(results: list[dict], out, title: str = "ivfc evaluation", rows: dict | None = None,
+                     name: str = "ours") -> dict:
+    """Metrics of NOCS results dicts, written as OUT/metrics.{json,md} and OUT/curves.png; returns the metrics."""
+    metrics = evaluate(results)
+    write_report(metrics, out, title=title, rows=rows, name=name)
+    return metrics
+
+
+def evaluate_dir(results_dir, out, title: str = "ivfc evaluation") -> dict:
+    """``ivfc eval --results DIR``: evaluate any NOCS results pkls (ours, SPD's, GIVEPose's) the same way."""
+    return evaluate_results(load_results_dir(results_dir), out, title=title)
+
+
+def load_model(checkpoint, untrained: bool = False, device=None):
+    """(model on device, checkpoint config dict): trained weights, or with ``untrained`` the same network at its
+    initialization (same seed and pretrained backbone, no training)."""
+    ckpt = load_checkpoint(checkpoint)
+    config = ckpt["config"]
+    mcfg = ModelConfig.from_dict(config["model"])
+    model = build_model(mcfg, config["train"]["seed"], config["train"].get("pretrained"))
+    if not untrained:
+        model.load_state_dict(ckpt["model"])
+    return model.to(pick_device(device) if not isinstance(device, torch.device) else device), config
+
+
+def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_size: int = 32, workers: int = 0,
+                        rows: dict | None = None, device=None, progress: bool = True) -> dict:
+    """Predict every instance of the test shards, write results pkls per frame and the metrics report into ``out``.
+
+    checkpoint : a run directory or its checkpoint.pt. Returns the metrics dict (metrics.evaluate format).
+    """
+    device = pick_device(device)
+    model, config = load_model(checkpoint, untrained, device)
+    mcfg = model.cfg
+    ds = ShardDataset(shards, input_size=mcfg.input_size, train=False, seed=config["train"]["seed"],
+                      mean_sizes={int(k): v for k, v in config["mean_sizes"].items()})
+    preds = predict(model, ds, device, batch_size, workers, progress)
+    out = Path(out)
+    res_dir = out / "results"
+    res_dir.mkdir(parents=True, exist_ok=True)
+    per_frame = results_per_frame(preds)
+    for key, res in per_frame.items():
+        write_result(res_dir / f"results_{key}.pkl", res)
+    what = "untrained" if untrained else "trained"
+    label = f"{mcfg.oracle + ' oracle' if mcfg.oracle else mcfg.variant} ({what})"
+    metrics = evaluate_results(list(per_frame.values()), out, title=f"ivfc eval: {label}; {GT_SCALE_NOTE}",
+                               rows=rows, name=what)
+    (out / "eval.json").write_text(json.dumps({"checkpoint": str(checkpoint), "shards": ds.shards,
+                                               "untrained": untrained, "instances": len(preds),
+                                               "frames": len(per_frame), "note": GT_SCALE_NOTE}, indent=1) + "\n")
+    return metrics

@@ -1,0 +1,332 @@
+"""GIVEPose training loop: presets, RAdam + Lookahead ("Ranger"), flat-then-cosine schedule, checkpoints, resume.
+
+A run directory ``RUN`` holds
+* ``config.json``   : the training options, the model config and the category mean sizes (written once);
+* ``checkpoint.pt`` : model, optimizer (with Lookahead's slow weights), scheduler, iteration / epoch / batch in
+  epoch, RNG states, config; rewritten atomically (temp name + rename) every ``ckpt_every`` iterations and at the end;
+* ``log.jsonl``     : one JSON line per logged step: iter, epoch, lr, seconds, and the mean of every loss term
+  over the iterations since the previous line.
+``resume=True`` continues from ``checkpoint.pt`` exactly (same data stream, same RNG states) provided the batch
+size and worker count are unchanged (the shard split across workers depends on the worker count).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from .data import ShardDataset, category_mean_sizes, collate, list_shards
+from .losses import compute_losses
+from .model import GIVEPose, ModelConfig
+
+CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.json"
+LOG = "log.jsonl"
+
+PRESETS: dict[str, dict] = {
+    # the paper's setting (REFERENCE §4): 300 epochs of 16k images, batch 48, Ranger lr 1e-3 wd 0.01
+    "paper": dict(model="paper", batch_size=48, lr=1e-3, weight_decay=0.01, epochs=300, epoch_samples=16000,
+                  warmup=100, anneal_from=0.72, clip=5.0, workers=8),
+    # a few minutes on 2 CPU cores (small ResNet, 128 px input, 64 px maps)
+    "cpu-small": dict(model="cpu-small", batch_size=16, lr=1e-3, weight_decay=0.01, epochs=30, epoch_samples=None,
+                      warmup=20, anneal_from=0.72, clip=5.0, workers=0),
+}
+
+
+class TrainError(ValueError):
+    """Unusable training options or run directory; the message is one line."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on. None fields take the preset's value (see PRESETS)."""
+    shards: list
+    out: str
+    preset: str = "cpu-small"
+    variant: str = "givepose"
+    oracle: str | None = None
+    epochs: int | None = None
+    iters: int | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    weight_decay: float | None = None
+    workers: int | None = None
+    seed: int = 0
+    pretrained: str | None = None
+    epoch_samples: int | None = None
+    warmup: int | None = None
+    anneal_from: float | None = None
+    clip: float | None = None
+    log_every: int = 10
+    ckpt_every: int = 200
+    device: str | None = None
+    model_overrides: dict = field(default_factory=dict)
+
+    def resolved(self) -> "TrainConfig":
+        if self.preset not in PRESETS:
+            raise TrainError(f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
+        p = PRESETS[self.preset]
+        d = asdict(self)
+        for k in ("batch_size", "lr", "weight_decay", "workers", "epoch_samples", "warmup", "anneal_from", "clip"):
+            if d[k] is None:
+                d[k] = p[k]
+        if d["epochs"] is None and d["iters"] is None:
+            d["epochs"] = p["epochs"]
+        d["shards"] = list_shards(self.shards)
+        return TrainConfig(**d)
+
+    def model_config(self) -> ModelConfig:
+        return ModelConfig.preset(PRESETS[self.preset]["model"], variant=self.variant, oracle=self.oracle,
+                                  **self.model_overrides)
+
+
+# ------------------------------------------------------------------------------------------- optimizer
+class Lookahead:
+    """Lookahead (Zhang et al. 2019) around an optimizer: every k steps, slow += alpha (fast - slow), fast = slow."""
+
+    def __init__(self, base: torch.optim.Optimizer, k: int = 6, alpha: float = 0.5):
+        self.base, self.k, self.alpha, self.steps = base, int(k), float(alpha), 0
+        self.slow = [[p.detach().clone() for p in g["params"]] for g in base.param_groups]
+
+    @property
+    def param_groups(self):
+        return self.base.param_groups
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        self.base.zero_grad(set_to_none=set_to_none)
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.base.step()
+        self.steps += 1
+        if self.steps % self.k == 0:
+            for g, slow in zip(self.base.param_groups, self.slow):
+                for p, q in zip(g["params"], slow):
+                    q.add_(p - q, alpha=self.alpha)
+                    p.copy_(q)
+
+    def state_dict(self) -> dict:
+        return {"base": self.base.state_dict(), "steps": self.steps, "slow": self.slow, "k": self.k,
+                "alpha": self.alpha}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.base.load_state_dict(sd["base"])
+        self.steps, self.k, self.alpha = sd["steps"], sd["k"], sd["alpha"]
+        with torch.no_grad():
+            for slow, saved in zip(self.slow, sd["slow"]):
+                for q, s in zip(slow, saved):
+                    q.copy_(s)
+
+
+class FlatCosine:
+    """LR factor at iteration i: linear warm-up from 0.001 over ``warmup`` its, flat, cosine to 0 from
+    ``anneal_from`` x total (GDR-Net's 'flat_and_anneal')."""
+
+    def __init__(self, total: int, warmup: int, anneal_from: float):
+        self.total, self.warmup, self.anneal_from = int(total), int(warmup), float(anneal_from)
+
+    def __call__(self, i: int) -> float:
+        f = 1.0
+        if i < self.warmup:
+            a = i / self.warmup
+            f = 0.001 * (1 - a) + a
+        start = self.anneal_from * self.total
+        if i >= start and self.total > start:
+            f *= 0.5 * (1 + math.cos(math.pi * (i - start) / (self.total - start)))
+        return f
+
+
+def build_optimizer(model: torch.nn.Module, cfg: TrainConfig, total: int):
+    """(Lookahead(RAdam, decoupled weight decay), LambdaLR(FlatCosine)) for the model's trainable parameters."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    base = torch.optim.RAdam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, decoupled_weight_decay=True)
+    sched = torch.optim.lr_scheduler.LambdaLR(base, FlatCosine(total, cfg.warmup, cfg.anneal_from))
+    return Lookahead(base), sched
+
+
+# ------------------------------------------------------------------------------------------- helpers
+def build_model(mcfg: ModelConfig, seed: int, pretrained: str | None = None) -> GIVEPose:
+    """The network at initialization: seeded, optionally with a local pretrained backbone state dict."""
+    torch.manual_seed(seed)
+    model = GIVEPose(mcfg)
+    if pretrained and mcfg.oracle is None:
+        from .backbones import load_pretrained
+        try:
+            load_pretrained(model, pretrained)
+        except (OSError, RuntimeError) as e:
+            raise TrainError(f"{pretrained}: cannot load pretrained weights ({e})") from None
+    return model
+
+
+def to_device(batch: dict, device) -> dict:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def pick_device(name: str | None) -> torch.device:
+    return torch.device(name or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+
+def _rng_state() -> dict:
+    st = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def _set_rng_state(st: dict) -> None:
+    torch.set_rng_state(st["torch"])
+    np.random.set_state(st["numpy"])
+    random.setstate(st["python"])
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def save_atomic(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _trim_log(path: Path, last_iter: int) -> None:
+    """Drop log lines past the checkpoint (written after it by a run that then died)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["iter"] <= last_iter]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(ln + "\n" for ln in keep))
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path) -> dict:
+    """A run's checkpoint dict (CPU tensors); TrainError naming the file if unreadable."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError, EOFError, ValueError) as e:
+        raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
+
+
+# ------------------------------------------------------------------------------------------- training
+def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = False, stop_at: int | None = None,
+          **options) -> Path:
+    """Train GIVEPose (or an oracle pose head) on shards; returns the run directory.
+
+    Pass a TrainConfig or its fields as keywords (``train(shards=..., out=..., preset='cpu-small', iters=200)``).
+    ``resume=True`` continues ``out/checkpoint.pt``; without it an existing checkpoint in ``out`` is an error.
+    ``stop_at`` ends this call after that iteration (checkpointed), as if interrupted; resume to go on.
+    """
+    cfg = (cfg or TrainConfig(**options)).resolved()
+    mcfg = cfg.model_config()
+    run = Path(cfg.out)
+    ckpt_path = run / CHECKPOINT
+    if ckpt_path.exists() and not resume:
+        raise TrainError(f"{run}: already holds a checkpoint; pass --resume to continue it or choose another --out")
+    run.mkdir(parents=True, exist_ok=True)
+    device = pick_device(cfg.device)
+    ckpt = None
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path)
+        saved = ckpt["config"]
+        for k in ("batch_size", "workers", "seed", "preset", "variant", "oracle"):
+            if saved["train"][k] != getattr(cfg, k):
+                raise TrainError(f"{ckpt_path}: was trained with {k}={saved['train'][k]!r}, not {getattr(cfg, k)!r}")
+        mean_sizes = {int(k): v for k, v in saved["mean_sizes"].items()}
+    else:
+        mean_sizes = category_mean_sizes(cfg.shards)
+
+    ds = ShardDataset(cfg.shards, input_size=mcfg.input_size, train=True, seed=cfg.seed, mean_sizes=mean_sizes)
+    ipe = ds.batches_per_epoch(cfg.batch_size, cfg.workers)
+    if cfg.epoch_samples:
+        ipe = min(ipe, cfg.epoch_samples // cfg.batch_size)
+    if ipe < 1:
+        raise TrainError(f"{cfg.shards[0]}: {len(ds)} samples give no full batch of {cfg.batch_size} "
+                         f"with {cfg.workers} workers; lower --batch-size")
+    total = int(cfg.iters) if cfg.iters else int(cfg.epochs) * ipe
+
+    model = build_model(mcfg, cfg.seed, cfg.pretrained).to(device)
+    opt, sched = build_optimizer(model, cfg, total)
+    config = {"train": asdict(cfg), "model": mcfg.to_dict(), "mean_sizes": {str(k): list(map(float, v))
+              for k, v in mean_sizes.items()}, "iters_per_epoch": ipe, "total_iters": total,
+              "samples": len(ds)}
+    it = epoch = in_epoch = 0
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        it, epoch, in_epoch = ckpt["iteration"], ckpt["epoch"], ckpt["iter_in_epoch"]
+        _set_rng_state(ckpt["rng"])
+        _trim_log(run / LOG, it)
+    else:
+        (run / LOG).unlink(missing_ok=True)
+        tmp = run / (CONFIG + ".tmp")
+        tmp.write_text(json.dumps(config, indent=1) + "\n")
+        os.replace(tmp, run / CONFIG)
+
+    def checkpoint():
+        save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                     "iteration": it, "epoch": epoch, "iter_in_epoch": in_epoch, "rng": _rng_state(),
+                     "config": config, "done": it >= total}, ckpt_path)
+
+    model.train()
+    bar = tqdm(total=total, initial=it, desc=f"train {cfg.preset}/{cfg.oracle or cfg.variant}", unit="it",
+               disable=not progress, dynamic_ncols=True)
+    sums: dict[str, float] = {}
+    n_sum, t0 = 0, time.time()
+    with open(run / LOG, "a") as log:
+        while it < total and it != stop_at:
+            ds.set_epoch(epoch, skip_batches=in_epoch, batch_size=cfg.batch_size)
+            loader = DataLoader(ds, batch_size=cfg.batch_size, num_workers=cfg.workers, collate_fn=collate,
+                                drop_last=True, pin_memory=device.type == "cuda")
+            for batch in loader:
+                batch = to_device(batch, device)
+                out = model(batch)
+                losses = compute_losses(out, batch, mcfg)
+                opt.zero_grad()
+                losses["total"].backward()
+                if cfg.clip:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+                opt.step()
+                sched.step()
+                it += 1
+                in_epoch += 1
+                for k, v in losses.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+                n_sum += 1
+                if in_epoch >= ipe:
+                    epoch, in_epoch = epoch + 1, 0
+                if it % cfg.log_every == 0 or it == total:
+                    rec = {"iter": it, "epoch": epoch, "lr": sched.get_last_lr()[0], "time": round(time.time() - t0, 3),
+                           **{k: v / n_sum for k, v in sums.items()}}
+                    log.write(json.dumps(rec) + "\n")
+                    log.flush()
+                    bar.set_postfix(loss=f"{rec['total']:.4f}")
+                    sums, n_sum = {}, 0
+                bar.update(1)
+                if it % cfg.ckpt_every == 0 or it == total or it == stop_at:
+                    checkpoint()
+                if it >= total or in_epoch == 0 or it == stop_at:
+                    break
+            else:
+                epoch, in_epoch = epoch + 1, 0   # loader ran dry early (cannot happen with exact counts)
+            del loader
+    bar.close()
+    if ckpt is not None and it == ckpt["iteration"]:
+        checkpoint()
+    return run
+
+
+def read_log(run) -> list[dict]:
+    """The run's log.jsonl as a list of dicts."""
+    p = Path(run) / LOG
+    return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()]
