@@ -12,12 +12,12 @@ import click
 from .layouts import LAYOUTS, SCALES
 
 
-def _parse_layouts(ctx, param, value: str) -> tuple[str, ...]:
+def _parse_layouts(value: str) -> tuple[str, ...]:
     names = tuple(x.strip() for x in value.split(",") if x.strip())
     bad = [x for x in names if x not in LAYOUTS]
     if bad or not names:
-        raise click.BadParameter(f"unknown layout {bad[0] if bad else value!r}; expected a comma list of "
-                                 f"{', '.join(LAYOUTS)}")
+        raise click.ClickException(f"--layouts: unknown layout {bad[0] if bad else value!r}; expected a comma "
+                                   f"list of {', '.join(LAYOUTS)}")
     return tuple(x for x in LAYOUTS if x in names)
 
 
@@ -34,16 +34,19 @@ def _check_out(out: Path, overwrite: bool) -> None:
 
 
 @click.command("synth")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
               help="Output root (created; must be empty unless --overwrite).")
-@click.option("--scale", type=click.Choice(list(SCALES)), default="small", show_default=True,
+@click.option("--scale", default="small", show_default=True,
               help="tiny: a few frames per split (tests); small: demo; full: REAL275-sized.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed; the same seed gives identical files.")
-@click.option("--layouts", "layouts", default=",".join(LAYOUTS), show_default=True, callback=_parse_layouts,
+@click.option("--layouts", "layouts", default=",".join(LAYOUTS), show_default=True,
               help="Comma list of layouts to write.")
 @click.option("--overwrite", is_flag=True, help="Replace a non-empty --out.")
-def synth(out: Path, scale: str, seed: int, layouts: tuple[str, ...], overwrite: bool) -> None:
+def synth(out: Path, scale: str, seed: int, layouts: str, overwrite: bool) -> None:
     """Synthetic NOCS-category meshes and RGB-D frames in the exact REAL275/CAMERA25/Wild6D layouts."""
+    if scale not in SCALES:
+        raise click.ClickException(f"--scale: unknown scale {scale!r}; expected one of {', '.join(SCALES)}")
+    layouts = _parse_layouts(layouts)
     from tqdm import tqdm
 
     from . import layouts as lay
