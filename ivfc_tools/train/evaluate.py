@@ -12,6 +12,7 @@ Output ``OUT/results/results_<frame key>.pkl`` (frame key = frame path with '/' 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,14 @@ from .trainer import build_model, load_checkpoint, pick_device, to_device
 GT_SCALE_NOTE = "absolute metrics use the GT metric scale (scale oracle); GT boxes as detections"
 
 
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) float32-accurate rotations -> the nearest rotations in float64 (SVD), det exactly +1."""
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    return U @ Vt
+
+
 @torch.no_grad()
 def predict(model, ds: ShardDataset, device, batch_size: int = 32, workers: int = 0, progress: bool = True):
     """Per instance (meta dict, R (3, 3) egocentric, t_over_s (3,), size (3,) unit norm), in shard order."""
@@ -40,7 +49,7 @@ def predict(model, ds: ShardDataset, device, batch_size: int = 32, workers: int 
     for batch in tqdm(loader, total=-(-len(ds) // batch_size), desc="eval", unit="batch", disable=not progress):
         pred = model(to_device(batch, device))
         size = F.normalize(pred["size"].float(), dim=-1).cpu().double().numpy()
-        R = pred["R"].cpu().double().numpy()
+        R = _orthonormal(pred["R"].cpu().double().numpy())
         ts = pred["t_over_s"].cpu().double().numpy()
         for i, meta in enumerate(batch["meta"]):
             out.append((meta, R[i], ts[i], size[i]))
@@ -123,7 +132,9 @@ def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_
     label = f"{mcfg.oracle + ' oracle' if mcfg.oracle else mcfg.variant} ({what})"
     metrics = evaluate_results(list(per_frame.values()), out, title=f"ivfc eval: {label}; {GT_SCALE_NOTE}",
                                rows=rows, name=what)
-    (out / "eval.json").write_text(json.dumps({"checkpoint": str(checkpoint), "shards": ds.shards,
-                                               "untrained": untrained, "instances": len(preds),
-                                               "frames": len(per_frame), "note": GT_SCALE_NOTE}, indent=1) + "\n")
+    tmp = out / "eval.json.tmp"
+    tmp.write_text(json.dumps({"checkpoint": str(checkpoint), "shards": ds.shards, "untrained": untrained,
+                               "instances": len(preds), "frames": len(per_frame), "note": GT_SCALE_NOTE},
+                              indent=1) + "\n")
+    os.replace(tmp, out / "eval.json")
     return metrics

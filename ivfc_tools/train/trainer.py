@@ -212,9 +212,12 @@ def load_checkpoint(path) -> dict:
     if path.is_dir():
         path = path / CHECKPOINT
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError, ValueError) as e:
-        raise TrainError(f"{path}: not a readable checkpoint ({e})") from None
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # any unpickling failure: missing, truncated, not a torch file
+        raise TrainError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict) or not {"model", "config"} <= set(ck):
+        raise TrainError(f"{path}: not an ivfc training checkpoint (no model/config entries)")
+    return ck
 
 
 # ------------------------------------------------------------------------------------------- training

@@ -1,0 +1,133 @@
+"""Training loop, exact resume, evaluation to NOCS results pkls, CLI; small oracle/pose heads to stay fast."""
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from ivfc_tools import conventions as cv
+from ivfc_tools.train import trainer as T
+from ivfc_tools.train.evaluate import evaluate_checkpoint, results_per_frame
+from ivfc_tools.train.metrics import evaluate
+from ivfc_tools.train.results import load_results_dir
+from test_train_data_shards import write_shards
+
+torch.set_num_threads(1)
+SMALL = dict(pose_channels=16, pose_fc=(64, 32))
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("loop")
+    return (write_shards(root / "train", 8, per_shard=4, seed=11, split="train"),
+            write_shards(root / "test", 6, per_shard=6, seed=12, split="test"))
+
+
+def _cfg(train_shards, out, **kw):
+    base = dict(shards=train_shards, out=str(out), preset="cpu-small", oracle="ivfc", batch_size=4, workers=0,
+                iters=8, log_every=1, warmup=2, lr=2e-3, model_overrides=SMALL)
+    return T.TrainConfig(**{**base, **kw})
+
+
+def test_lookahead_and_schedule():
+    f = T.FlatCosine(total=100, warmup=10, anneal_from=0.72)
+    assert f(0) == pytest.approx(0.001) and f(10) == 1.0 and f(72) == 1.0
+    assert f(86) == pytest.approx(0.5, abs=0.01) and f(100) == pytest.approx(0.0, abs=1e-9)
+    # lookahead with plain SGD: after k steps the weights are slow + alpha (fast - slow)
+    w = torch.nn.Parameter(torch.zeros(1))
+    opt = T.Lookahead(torch.optim.SGD([w], lr=1.0), k=2, alpha=0.5)
+    for _ in range(2):
+        opt.zero_grad()
+        (-w.sum()).backward()        # gradient -1: each fast step adds 1
+        opt.step()
+    assert float(w.detach()) == pytest.approx(1.0)   # fast reached 2, slow 0 -> 0 + 0.5 * 2
+
+
+def test_train_resumes_exactly_and_loss_drops(data, tmp_path):
+    train_shards, _ = data
+    full = T.train(_cfg(train_shards, tmp_path / "full"), progress=False)
+    part = tmp_path / "part"
+    T.train(_cfg(train_shards, part), progress=False, stop_at=5)
+    ck = T.load_checkpoint(part)
+    assert ck["iteration"] == 5 and not ck["done"]
+    with pytest.raises(T.TrainError, match="--resume"):
+        T.train(_cfg(train_shards, part), progress=False)
+    T.train(_cfg(train_shards, part), progress=False, resume=True)
+    a, b = T.load_checkpoint(full), T.load_checkpoint(part)
+    assert b["done"] and b["iteration"] == 8 and b["epoch"] == 4
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=0)
+    la, lb = T.read_log(full), T.read_log(part)
+    assert [r["iter"] for r in lb] == list(range(1, 9))
+    for ra, rb in zip(la, lb):
+        assert ra["total"] == pytest.approx(rb["total"], rel=0, abs=0) and set(ra) >= {"rot", "pm", "trans", "lr"}
+    # a longer run on the same 8 samples (DZI on): the loss clearly falls
+    long = T.train(_cfg(train_shards, tmp_path / "long", iters=100, log_every=20, lr=2e-2), progress=False)
+    log = T.read_log(long)
+    assert log[-1]["total"] < 0.85 * log[0]["total"], (log[0]["total"], log[-1]["total"])
+    assert log[-1]["trans"] < 0.8 * log[0]["trans"]
+    cfg = json.loads((long / "config.json").read_text())
+    assert cfg["iters_per_epoch"] == 2 and cfg["total_iters"] == 100 and cfg["model"]["oracle"] == "ivfc"
+
+
+def test_eval_writes_valid_pkls_the_metrics_accept(data, tmp_path):
+    train_shards, test_shards = data
+    run = T.train(_cfg(train_shards, tmp_path / "run", iters=2), progress=False)
+    m = evaluate_checkpoint(run, test_shards, tmp_path / "ev", progress=False)
+    results = load_results_dir(tmp_path / "ev" / "results")
+    assert len(results) == 3                                  # 6 instances, 2 per frame
+    assert sorted(p.name for p in (tmp_path / "ev" / "results").glob("*.pkl"))[0] == "results_scene_1_0000.pkl"
+    for r in results:
+        for i in range(len(r["gt_class_ids"])):
+            s_gt, R_gt, t_gt = cv.split_sRT(r["gt_RTs"][i])
+            s_pr, R_pr, _ = cv.split_sRT(r["pred_RTs"][i])
+            assert s_pr == pytest.approx(s_gt, rel=1e-9)       # the GT-scale oracle
+            np.testing.assert_allclose(R_pr @ R_pr.T, np.eye(3), atol=1e-6)
+            np.testing.assert_allclose(np.linalg.norm(r["pred_scales"][i]), 1.0, atol=1e-6)
+        np.testing.assert_array_equal(r["pred_class_ids"], r["gt_class_ids"])
+    assert evaluate(results)["scale_agnostic"] == m["scale_agnostic"]   # the pkls hold what was scored
+    md = (tmp_path / "ev" / "metrics.md").read_text()
+    assert "GT metric scale" in md
+    # the untrained network: a different prediction from the same initialization
+    mu = evaluate_checkpoint(run, test_shards, tmp_path / "ev0", untrained=True, progress=False)
+    assert mu["counts"]["images"] == 3
+
+
+def test_results_from_gt_predictions_score_100(data):
+    """The pkl builder itself: GT poses as predictions give 100 on every scale-agnostic metric."""
+    from ivfc_tools.train.data import ShardDataset
+    _, test_shards = data
+    ds = ShardDataset(test_shards, input_size=32, train=False)
+    preds = [(s["meta"], np.array(s["meta"]["R"]), np.array(s["meta"]["t"]) / s["meta"]["s"],
+              np.array(s["meta"]["size"])) for s in ds]
+    res = results_per_frame(preds)
+    assert sorted(res) == ["scene_1_0000", "scene_1_0001", "scene_1_0002"]
+    r = res["scene_1_0001"]
+    assert r["gt_bboxes"].shape == (2, 4) and r["image_path"] == "real275/test/scene_1/0001"
+    m = evaluate(list(res.values()))
+    assert all(v == pytest.approx(100.0) for v in m["scale_agnostic"]["mean"].values())
+    assert all(v == pytest.approx(100.0) for v in m["absolute"]["mean"].values())
+
+
+def test_cli_train_eval_and_bad_input(data, tmp_path):
+    from ivfc_tools.cli import main
+    train_shards, test_shards = data
+    r = CliRunner().invoke(main, ["train", "--shards", ",".join(train_shards), "--out", str(tmp_path / "r"),
+                                  "--oracle", "nocs", "--iters", "1", "--batch-size", "4", "--quiet"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["eval", "--checkpoint", str(tmp_path / "r"), "--shards", test_shards[0],
+                                  "--out", str(tmp_path / "e"), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "NIoU25" in r.output
+    r = CliRunner().invoke(main, ["eval", "--results", str(tmp_path / "e" / "results"), "--out", str(tmp_path / "e2")])
+    assert r.exit_code == 0, r.output
+    a = json.loads((tmp_path / "e" / "metrics.json").read_text())["scale_agnostic"]
+    b = json.loads((tmp_path / "e2" / "metrics.json").read_text())["scale_agnostic"]
+    assert a == b
+    r = CliRunner().invoke(main, ["train", "--shards", str(tmp_path / "missing"), "--out", str(tmp_path / "x")])
+    assert r.exit_code != 0 and "missing" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(main, ["eval", "--checkpoint", train_shards[0], "--shards", test_shards[0],
+                                  "--out", str(tmp_path / "y")])
+    assert r.exit_code != 0 and "checkpoint" in r.output
