@@ -113,7 +113,7 @@ def test_labels_cli_writes_and_resumes(unlabelled, tmp_path):
         s, R, t = truth[("camera25", "train", "00000/0000")][inst_id]
         assert np.linalg.norm(lab["translations"][i] - t) < 0.003
     files[1].unlink()
-    res = runner.invoke(datasets_cli, args)
+    res = runner.invoke(datasets_cli, args + ["--workers", "2"])
     assert res.exit_code == 0 and "written 1" in res.output and "resumed 2" in res.output
     # test split: labels from gts (matched), no derivation needed
     res = runner.invoke(datasets_cli, ["labels", "--dataset", "real275", "--root", str(unlabelled), "--split",

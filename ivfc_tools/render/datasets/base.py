@@ -164,6 +164,9 @@ class Dataset:
             except DatasetError as e:
                 self._skip(e.path, e.problem, "error")
                 continue
+            except Exception as e:  # a reader bug or unforeseen input: skip the frame, loudly, never die halfway
+                self._skip(self.root / name, f"unexpected {type(e).__name__}: {e}", "error")
+                continue
             if fr is not None:
                 yield fr
 

@@ -56,7 +56,8 @@ def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive
 @click.option("--derive", is_flag=True, help="Derive poses (coord vs depth) where no gts exist.")
 @click.option("--out", "cache_dir", type=click.Path(path_type=Path), required=True,
               help="Cache folder (mirrors the dataset tree); existing labels there are kept (resume).")
-def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir):
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64), help="Worker processes.")
+def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir, workers):
     """Write gts-matched or derived labels in SPD _label.pkl format under --out; resumable."""
     from . import open_dataset
     from .io import DatasetError
@@ -70,7 +71,7 @@ def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_di
         ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
                           labels_in_mug_frame=labels_in_mug_frame)
         assert isinstance(ds, NocsDataset)
-        counts = cache_labels(ds, progress=True)
+        counts = cache_labels(ds, progress=True, workers=workers)
     except DatasetError as e:
         raise click.ClickException(str(e)) from None
     click.echo(", ".join(f"{k} {v}" for k, v in counts.items()))

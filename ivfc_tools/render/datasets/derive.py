@@ -66,10 +66,13 @@ def _residuals(p, X, s, R, t) -> np.ndarray:  # (n,) metres
 
 def align_similarity(p: np.ndarray, X: np.ndarray, *, threshold_m: float = 0.01, iterations: int = 200,
                      refine_steps: int = 5, min_threshold_m: float = 0.002, seed: int = 0,
-                     fixed_scale: float | None = None) -> Alignment | None:
+                     fixed_scale: float | None = None, score_points: int = 2000,
+                     min_iterations: int = 20) -> Alignment | None:
     """Robust similarity from NOCS points p (n, 3) to camera points X (n, 3) metres; None if no consensus.
 
-    RANSAC: ``iterations`` minimal 4-point Umeyama fits, inliers = residual < ``threshold_m``; the best
+    RANSAC: up to ``iterations`` minimal 4-point Umeyama fits (adaptive stop once a 99.9% chance of an
+    all-inlier sample is reached, at least ``min_iterations``), scored on ``score_points`` random points,
+    inliers = residual < ``threshold_m``; the best
     consensus is refit, then ``refine_steps`` times the inlier set is recomputed with the threshold
     max(min_threshold_m, 3 * 1.4826 * MAD of the inlier residuals) and refit. Deterministic (``seed``).
     ``fixed_scale``: fit only R, t with this s (see :func:`umeyama`).
@@ -80,17 +83,21 @@ def align_similarity(p: np.ndarray, X: np.ndarray, *, threshold_m: float = 0.01,
     if n < 4:
         return None
     rng = np.random.default_rng(seed)
-    best, best_count = None, 0
-    for _ in range(iterations):
+    # hypotheses are scored on a fixed random subset (speed); the refits below use every point
+    sub = rng.choice(n, min(n, score_points), replace=False)
+    ps, Xs = p[sub], X[sub]
+    best, best_count, needed, it = None, 0, iterations, 0
+    while it < min(needed, iterations):
+        it += 1
         idx = rng.choice(n, 4, replace=False)
         fit = umeyama(p[idx], X[idx], fixed_scale)
         if fit is None:
             continue
-        count = int((_residuals(p, X, *fit) < threshold_m).sum())
+        count = int((_residuals(ps, Xs, *fit) < threshold_m).sum())
         if count > best_count:
             best, best_count = fit, count
-            if count == n:
-                break
+            w = count / len(sub)  # adaptive stop: P(no all-inlier 4-sample in `needed` draws) < 1e-3
+            needed = max(min_iterations, int(np.ceil(np.log(1e-3) / np.log(max(1e-12, 1 - w ** 4)))))
     if best is None or best_count < 4:
         return None
     inl = _residuals(p, X, *best) < threshold_m
@@ -114,6 +121,19 @@ def align_similarity(p: np.ndarray, X: np.ndarray, *, threshold_m: float = 0.01,
     return Alignment(s=s, R=R, t=t, inliers=inl, rms_m=rms)
 
 
+_RAYS: dict[tuple, np.ndarray] = {}
+
+
+def _rays(K, width: int, height: int) -> np.ndarray:
+    """conventions.pixel_rays, cached per (K, size): (h, w, 3)."""
+    key = (np.asarray(K, np.float64).tobytes(), int(width), int(height))
+    if key not in _RAYS:
+        if len(_RAYS) > 8:
+            _RAYS.clear()
+        _RAYS[key] = cv.pixel_rays(K, width, height)
+    return _RAYS[key]
+
+
 def instance_points(coord: np.ndarray, depth_mm: np.ndarray, ids: np.ndarray, instance_id: int,
                     K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """NOCS points p (n, 3) and camera points X (n, 3) metres at the instance's pixels with depth > 0.
@@ -125,7 +145,7 @@ def instance_points(coord: np.ndarray, depth_mm: np.ndarray, ids: np.ndarray, in
     bg = np.all(np.abs(coord - np.array([-0.5, -0.5, 0.5], np.float32)) < 1e-6, axis=-1)
     sel &= ~bg
     vs, us = np.nonzero(sel)
-    rays = cv.pixel_rays(K, coord.shape[1], coord.shape[0])[vs, us]
+    rays = _rays(K, coord.shape[1], coord.shape[0])[vs, us]
     X = rays * (depth_mm[vs, us].astype(np.float64) * 0.001)[:, None]
     return coord[vs, us].astype(np.float64), X
 

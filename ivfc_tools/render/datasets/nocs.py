@@ -309,50 +309,69 @@ class NocsDataset(Dataset):
                         visible_pixels=n_valid)
 
 
-def cache_labels(ds: NocsDataset, *, progress: bool = True) -> dict[str, int]:
+def _cache_one(ds: NocsDataset, name: str) -> tuple[str, list]:
+    """Label one frame into the cache -> (outcome, [Skip]); see :func:`cache_labels`."""
+    from .base import Skip
+
+    P = ds.paths(name)
+    cp = ds.cache_path(name)
+    if P["label"].is_file():
+        return "has_label_pkl", []
+    if cp.is_file():
+        return "resumed", []
+    try:
+        meta = {m[0]: m for m in read_meta(P["meta"])}
+        ids = read_mask(P["mask"])
+        depth = read_depth(P["depth"])
+        present = set(np.unique(ids).tolist()) - {cv.MASK_BACKGROUND}
+        unknown = sorted(present - set(meta))
+        if unknown:
+            raise DatasetError(P["mask"], f"mask ids {unknown} absent from {P['meta'].name}")
+        gp = ds.gts_path(name)
+        if gp is not None and gp.is_file():
+            lab = ds._from_gts(P, meta, ids, lb.read_gts(gp))
+        elif ds.derive:
+            lab = ds.derive_label(name, P, meta, ids, depth)
+        else:
+            return "unlabelled", [Skip(ds.split_dir / name, "no gts and derive is off", "unlabelled")]
+    except DatasetError as e:
+        return "failed", [Skip(e.path, e.problem, "error")]
+    lb.write_label(cp, lab)
+    return "written", [Skip(f"{P['mask']}#{i}", r, k) for i, r, k in lab.get("skipped", [])]
+
+
+def cache_labels(ds: NocsDataset, *, progress: bool = True, workers: int = 1) -> dict[str, int]:
     """Write every frame's label (gts-matched, or derived when ``ds.derive``) to ``ds.cache_dir``; resumable.
 
-    Frames with an SPD ``_label.pkl`` in the dataset, or an existing cache file, are not redone. Broken frames
-    are recorded in ``ds.skipped`` and counted as 'failed'. Returns counts by outcome.
+    Frames with an SPD ``_label.pkl`` in the dataset, or an existing cache file, are not redone (each cache
+    file is written atomically, so an interrupted run resumes cleanly). Broken frames are recorded in
+    ``ds.skipped`` and counted as 'failed'. ``workers`` > 1 uses a process pool. Returns counts by outcome.
     """
+    from functools import partial
+
     from tqdm import tqdm
 
     if ds.cache_dir is None:
         raise DatasetError(ds.split_dir, "cache_labels needs a cache_dir")
     ds.skipped = []
-    counts = {"written": 0, "resumed": 0, "has_label_pkl": 0, "unlabelled": 0, "failed": 0}
-    for name in tqdm(ds.list_frames(), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress):
-        P = ds.paths(name)
-        cp = ds.cache_path(name)
-        if P["label"].is_file():
-            counts["has_label_pkl"] += 1
-            continue
-        if cp.is_file():
-            counts["resumed"] += 1
-            continue
-        try:
-            meta = {m[0]: m for m in read_meta(P["meta"])}
-            ids = read_mask(P["mask"])
-            depth = read_depth(P["depth"])
-            present = set(np.unique(ids).tolist()) - {cv.MASK_BACKGROUND}
-            unknown = sorted(present - set(meta))
-            if unknown:
-                raise DatasetError(P["mask"], f"mask ids {unknown} absent from {P['meta'].name}")
-            gp = ds.gts_path(name)
-            if gp is not None and gp.is_file():
-                lab = ds._from_gts(P, meta, ids, lb.read_gts(gp))
-            elif ds.derive:
-                lab = ds.derive_label(name, P, meta, ids, depth)
-            else:
-                ds._skip(ds.split_dir / name, "no gts and derive is off", "unlabelled")
-                counts["unlabelled"] += 1
-                continue
-        except DatasetError as e:
-            ds._skip(e.path, e.problem, "error")
-            counts["failed"] += 1
-            continue
-        for inst_id, reason, kind in lab.get("skipped", []):
-            ds._skip(f"{P['mask']}#{inst_id}", reason, kind)
-        lb.write_label(cp, lab)
-        counts["written"] += 1
+    counts = dict.fromkeys(("written", "resumed", "has_label_pkl", "unlabelled", "failed"), 0)
+    names = ds.list_frames()
+    bar = tqdm(total=len(names), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress)
+    work = partial(_cache_one, ds)
+    if workers > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            results = pool.imap(work, names, chunksize=8)
+            for outcome, skips in results:
+                counts[outcome] += 1
+                ds.skipped.extend(skips)
+                bar.update()
+    else:
+        for name in names:
+            outcome, skips = work(name)
+            counts[outcome] += 1
+            ds.skipped.extend(skips)
+            bar.update()
+    bar.close()
     return counts

@@ -6,6 +6,7 @@ Layout::
     <root>/test_set/<cat>/<seq>/<obj>/metadata  JSON, 'K' 9 floats column-major (conventions.wild6d_K)
     <root>/test_set/<cat>/<seq>/<obj>/images/<n>.jpg, <n>-mask.png (0/255), <n>-depth.png (uint16 mm)
     <root>/test_set/pkl_annotations/<cat>/<cat>-<seq>-<obj>.pkl  {'annotations': [.. per frame index ..]}
+        (as the public Wild6D loaders read it; <root>/pkl_annotations/ beside test_set/ is accepted too)
         annotations[int(n)] = {'name', 'class_id', 'rotation' (3, 3), 'translation' (3,) m, 'size' (3,) m}
 
 Frames are portrait 480 wide x 640 high; one object per frame (mask id 1 after ``io.read_mask(.., 'binary')``);
@@ -81,9 +82,12 @@ class Wild6DDataset(Dataset):
         cat, seq, obj, n = name.split("/")
         video = self.test_dir / cat / seq / obj
         img = video / "images"
+        ann = self.test_dir / "pkl_annotations" / cat / f"{cat}-{seq}-{obj}.pkl"
+        beside = self.root / "pkl_annotations" / cat / ann.name
+        if not ann.is_file() and beside.is_file():
+            ann = beside
         return {"color": img / f"{n}.jpg", "mask": img / f"{n}-mask.png", "depth": img / f"{n}-depth.png",
-                "metadata": video / "metadata",
-                "annotation": self.test_dir / "pkl_annotations" / cat / f"{cat}-{seq}-{obj}.pkl"}
+                "metadata": video / "metadata", "annotation": ann}
 
     def _annotations(self, path: Path) -> list:
         if path not in self._ann:
