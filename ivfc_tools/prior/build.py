@@ -1,0 +1,246 @@
+"""Orchestration of ``ivfc build-prior``: inputs -> per-category priors -> consensus meshes -> PRIORS/.
+
+Layout written under ``out``::
+
+    <category>/prior_points.npy   (n_points, 3) float32, NOCS frame
+    <category>/consensus.ply      consensus mesh, NOCS frame, vertex colours = round(255 * (xyz + 0.5))
+    <category>/consensus.obj      the same mesh (positions only)
+    <category>/report.json        instances used/skipped, mesh checks, Chamfer numbers
+    <category>/preview.png        three views of the mesh with the prior points
+    spd_ae.pt                     (method spd-ae) autoencoder state_dict + category embeddings
+    manifest.json                 method, parameters, input hashes, package versions, output hashes
+
+Each category folder is written under a temporary name and swapped in when complete; the manifest last.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from tqdm import tqdm
+
+from ..conventions import CATEGORIES
+from ..meshio import farthest_point_sampling, file_sha256
+from . import chamfer, consensus, loading, report
+
+METHODS = ("spd-ae", "import-spd", "chamfer-mean")
+MUG_FRAMES = ("nocs", "spd")
+SPD_ORDER = ("bottle", "bowl", "camera", "can", "laptop", "mug")
+DEFAULT_EPOCHS = {"spd-ae": 100, "chamfer-mean": 300}
+
+
+class BuildError(ValueError):
+    """A bad input that stops the build; one line naming the file or option."""
+
+
+def load_spd_file(path, n_points: int = 1024) -> dict[str, np.ndarray]:
+    """SPD ``mean_points_emb.npy`` (6, n, 3), SPD category order -> {category: (n_points, 3) float64}."""
+    p = Path(path)
+    if not p.is_file():
+        raise BuildError(f"{p}: no such file")
+    try:
+        arr = np.load(p, allow_pickle=False)
+    except Exception as e:
+        raise BuildError(f"{p}: not a .npy array ({type(e).__name__})") from None
+    if arr.ndim != 3 or arr.shape[0] != 6 or arr.shape[2] != 3:
+        raise BuildError(f"{p}: expected shape (6, n, 3) in SPD order {','.join(SPD_ORDER)}, got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise BuildError(f"{p}: contains NaN/inf")
+    if arr.shape[1] < n_points:
+        raise BuildError(f"{p}: has {arr.shape[1]} points per prior, fewer than --points {n_points}")
+    out = {}
+    for c, pts in zip(SPD_ORDER, arr.astype(np.float64)):
+        out[c] = pts if len(pts) == n_points else farthest_point_sampling(pts, n_points, seed=0)
+    return out
+
+
+def recentre_to_nocs(points: np.ndarray) -> np.ndarray:
+    """Points (n, 3) -> NOCS bbox frame: tight-bbox centre at 0, bbox diagonal 1."""
+    lo, hi = points.min(0), points.max(0)
+    return (points - (lo + hi) / 2) / np.linalg.norm(hi - lo)
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+    import platform
+
+    out = {"python": platform.python_version()}
+    for name in ("numpy", "scipy", "trimesh", "open3d", "open3d-cpu", "pymeshlab", "torch", "ivfc"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def _write_ply(path, mesh: trimesh.Trimesh) -> None:
+    """Binary PLY with float32 positions and uint8 RGB = NOCS + 0.5 (deterministic bytes)."""
+    v = mesh.vertices.astype("<f4")
+    c = np.clip(np.rint((mesh.vertices + 0.5) * 255.0), 0, 255).astype(np.uint8)
+    f = mesh.faces.astype("<i4")
+    header = ("ply\nformat binary_little_endian 1.0\ncomment ivfc consensus mesh, NOCS frame, colour = NOCS + 0.5\n"
+              f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
+    vert = np.empty(len(v), dtype=[("p", "<f4", 3), ("c", "u1", 3)])
+    vert["p"], vert["c"] = v, c
+    face = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", 3)])
+    face["n"], face["i"] = 3, f
+    with open(path, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
+
+
+def _write_obj(path, mesh: trimesh.Trimesh) -> None:
+    lines = ["# ivfc consensus mesh, NOCS frame"]
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in mesh.faces]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def _swap_in(tmp: Path, final: Path) -> None:
+    """Replace ``final`` by the complete ``tmp`` folder (old one removed only after the rename)."""
+    old = final.with_name(f".{final.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: dict, depth: int, recon: str,
+                   seed: int) -> dict:
+    """Consensus + all files of one category; returns its report dict."""
+    mesh, cinfo = consensus.build_consensus(prior, depth=depth, recon=recon)
+    tmp = out / f".{category}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    np.save(tmp / "prior_points.npy", prior.astype(np.float32))
+    _write_ply(tmp / "consensus.ply", mesh)
+    _write_obj(tmp / "consensus.obj", mesh)
+    rep = {"category": category, **info, "consensus": cinfo,
+           **report.mesh_report(mesh, prior, clouds if clouds is not None and len(clouds) else None, seed=seed)}
+    (tmp / "report.json").write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
+    report.save_preview(tmp / "preview.png", mesh, prior, title=f"{category}: {info.get('method', '')}")
+    _swap_in(tmp, out / category)
+    return rep
+
+
+def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
+                 spd_file=None, n_points: int = 1024, poisson_depth: int = 8, recon: str = "open3d",
+                 epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
+                 ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32) -> dict:
+    """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written)."""
+    if method not in METHODS:
+        raise BuildError(f"--method: unknown {method!r} (expected {', '.join(METHODS)})")
+    if mug_frame not in MUG_FRAMES:
+        raise BuildError(f"--mug-frame: unknown {mug_frame!r}")
+    bad = [c for c in categories if c not in CATEGORIES]
+    if bad:
+        raise BuildError(f"--categories: unknown {', '.join(bad)} (expected some of {','.join(CATEGORIES)})")
+    if method != "import-spd" and meshes is None:
+        raise BuildError(f"--meshes is required for --method {method}")
+    if method == "import-spd" and spd_file is None:
+        raise BuildError("--spd-file is required for --method import-spd")
+    if method != "import-spd" and mug_frame == "spd":
+        raise BuildError("--mug-frame spd applies to --method import-spd only (other priors are built in NOCS)")
+    epochs = DEFAULT_EPOCHS.get(method, 0) if epochs is None else int(epochs)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    inputs: dict = {}
+    clouds: dict[str, loading.CategoryClouds] = {}
+    if meshes is not None:
+        meshes = Path(meshes)
+        if not meshes.is_dir():
+            raise BuildError(f"{meshes}: --meshes is not a directory")
+        resolved, found = loading.discover(meshes, layout, categories)
+        inputs["meshes"] = {"dir": str(meshes), "layout": resolved}
+        for c in tqdm(categories, desc="load meshes", disable=not progress, unit="category"):
+            clouds[c] = loading.load_category(c, found[c], meshes, seed=seed, n_points=n_points)
+        inputs["meshes"]["files"] = {c: {os.path.relpath(p, meshes): file_sha256(p) for p in clouds[c].used}
+                                     for c in categories}
+        if method != "import-spd" and not any(len(cc.used) for cc in clouds.values()):
+            n_skip = sum(len(cc.skipped) for cc in clouds.values())
+            first = next((s for cc in clouds.values() for s in cc.skipped), None)
+            why = f"; first: {first['path']}: {first['reason']}" if first else ""
+            raise BuildError(f"{meshes}: no usable meshes for {','.join(categories)} with layout {resolved} "
+                             f"({n_skip} skipped{why})")
+
+    priors: dict[str, np.ndarray] = {}
+    extra: dict = {}
+    if method == "import-spd":
+        inputs["spd_file"] = {"path": str(spd_file), "sha256": file_sha256(spd_file)}
+        spd = load_spd_file(spd_file, n_points)
+        for c in categories:
+            priors[c] = recentre_to_nocs(spd[c]) if (c == "mug" and mug_frame == "nocs") else spd[c]
+    elif method == "chamfer-mean":
+        for c in tqdm([c for c in categories if len(clouds[c].used)], desc="chamfer-mean", disable=not progress,
+                      unit="category"):
+            priors[c] = chamfer.chamfer_mean_prior(clouds[c].points, n_points=n_points, iters=epochs, seed=seed)
+    else:
+        import torch
+
+        from . import spd_ae
+
+        cats = [c for c in categories if len(clouds[c].used)]
+        dense = np.concatenate([clouds[c].dense for c in cats])
+        targets = np.concatenate([clouds[c].points for c in cats])
+        bar = tqdm(total=epochs, desc="spd-ae epochs", disable=not progress, unit="epoch")
+
+        def tick(ep, loss):
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4f}")
+
+        model, losses = spd_ae.train_ae(dense, targets, epochs=epochs, batch=ae_batch, lr=ae_lr, seed=seed,
+                                        progress=tick, n_in=ae_n_in)
+        bar.close()
+        for c in cats:
+            priors[c] = spd_ae.category_prior(model, clouds[c].dense, n_in=ae_n_in)
+        tmp = out / ".spd_ae.pt.tmp"
+        torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
+                    "categories": cats, "losses": losses}, tmp)
+        os.replace(tmp, out / "spd_ae.pt")
+        extra["final_loss"] = losses[-1] if losses else None
+
+    reports = {}
+    for c in tqdm(list(priors), desc="consensus", disable=not progress, unit="category"):
+        cc = clouds.get(c)
+        info = {"method": method, "mug_frame": mug_frame if c == "mug" else None,
+                "instances_used": cc.used if cc else [], "instances_skipped": cc.skipped if cc else []}
+        rep = write_category(out, c, priors[c], cc.points if cc else None, info, poisson_depth, recon, seed)
+        reports[c] = rep
+    missing = [c for c in categories if c not in priors]
+    for c in missing:  # a category with no usable mesh: report what was skipped, keep any older outputs
+        (out / f"{c}.skipped.json").write_text(json.dumps(
+            {"category": c, "instances_skipped": clouds[c].skipped if c in clouds else []}, indent=2) + "\n")
+
+    manifest = {
+        "method": method,
+        "params": {"layout": layout, "categories": list(categories), "points": n_points,
+                   "poisson_depth": poisson_depth, "recon": recon, "epochs": epochs, "seed": seed,
+                   "mug_frame": mug_frame, **({"ae_n_in": ae_n_in, "ae_lr": ae_lr, "ae_batch": ae_batch}
+                                              if method == "spd-ae" else {})},
+        "inputs": inputs,
+        "versions": _versions(),
+        "categories": {c: {"instances_used": len(reports[c]["instances_used"]),
+                           "instances_skipped": len(reports[c]["instances_skipped"]),
+                           "watertight": reports[c]["watertight"], "manifold": reports[c]["manifold"],
+                           "files": {f: file_sha256(out / c / f) for f in
+                                     ("prior_points.npy", "consensus.ply", "consensus.obj", "report.json",
+                                      "preview.png")}} for c in reports},
+        "categories_without_prior": missing,
+        **extra,
+    }
+    tmp = out / ".manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, out / "manifest.json")
+    return manifest

@@ -1,0 +1,60 @@
+"""``ivfc build-prior``: thin click wrapper around :func:`ivfc_tools.prior.build.build_priors`."""
+from __future__ import annotations
+
+import click
+
+from ..conventions import CATEGORIES
+from ..meshio import MeshError
+
+
+@click.command("build-prior")
+@click.option("--meshes", type=click.Path(file_okay=False, path_type=str), default=None,
+              help="Folder of object models (required except for --method import-spd).")
+@click.option("--layout", type=click.Choice(["auto", "shapenet", "nocs-camera", "nocs-real", "flat"]),
+              default="auto", show_default=True,
+              help="shapenet: <synset>/<id>/models/model_normalized.obj; nocs-camera: [obj_models/]train/<synset>/"
+                   "<id>/model.obj (z-flipped); nocs-real: [obj_models/]real_train/<cat>_*.obj + .txt extents; "
+                   "flat: <category>/*.obj|ply|...; auto: the first that finds files.")
+@click.option("--categories", default=",".join(CATEGORIES), show_default=True, help="Comma-separated categories.")
+@click.option("--method", type=click.Choice(["spd-ae", "import-spd", "chamfer-mean"]), default="spd-ae",
+              show_default=True, help="spd-ae: train SPD's point AE, prior = decoder(mean embedding); import-spd: "
+              "SPD's mean_points_emb.npy; chamfer-mean: points minimizing the mean Chamfer distance (no network).")
+@click.option("--spd-file", type=click.Path(dir_okay=False, path_type=str), default=None,
+              help="SPD mean_points_emb.npy (6x1024x3, order bottle,bowl,camera,can,laptop,mug).")
+@click.option("--points", "n_points", type=click.IntRange(16, 100000), default=1024, show_default=True,
+              help="Points per prior.")
+@click.option("--poisson-depth", type=click.IntRange(4, 12), default=8, show_default=True)
+@click.option("--recon", type=click.Choice(["open3d", "pymeshlab"]), default="open3d", show_default=True,
+              help="Poisson implementation (both screened Poisson, single-threaded, deterministic).")
+@click.option("--epochs", type=click.IntRange(1, None), default=None,
+              help="spd-ae training epochs (default 100) / chamfer-mean optimization steps (default 300).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--mug-frame", type=click.Choice(["nocs", "spd"]), default="nocs", show_default=True,
+              help="Frame of an imported SPD mug prior. SPD's mug prior lives in SPD's re-centred mug frame "
+                   "(mug_meta: origin on the body axis). nocs: re-centre it to the NOCS bbox frame (bbox centre "
+                   "at 0, diagonal 1, like every NOCS model, so IVFC maps share the NOCS mug pose); spd: keep it "
+                   "as SPD ships it (pair it with mug_meta-transformed poses). import-spd only.")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
+def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_depth, recon, epochs, seed,
+                mug_frame, out):
+    """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
+
+    Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
+    OUT/manifest.json. Unusable meshes are skipped and listed in report.json.
+    """
+    from .build import BuildError, build_priors
+
+    cats = tuple(c.strip() for c in categories.split(",") if c.strip())
+    try:
+        manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=cats,
+                                spd_file=spd_file, n_points=n_points, poisson_depth=poisson_depth, recon=recon,
+                                epochs=epochs, seed=seed, mug_frame=mug_frame)
+    except (BuildError, MeshError, OSError) as e:
+        raise click.ClickException(" ".join(str(e).split())) from None
+    if not manifest["categories"]:
+        raise click.ClickException(f"{meshes}: no category has a usable mesh")
+    for c, r in manifest["categories"].items():
+        click.echo(f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
+                   f"watertight={r['watertight']} manifold={r['manifold']}")
+    if manifest["categories_without_prior"]:
+        click.echo(f"no usable meshes: {', '.join(manifest['categories_without_prior'])}", err=True)

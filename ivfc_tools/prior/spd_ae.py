@@ -1,0 +1,97 @@
+"""SPD's point autoencoder (object-deformnet ``PointCloudAE``-style), in torch; prior = decoder(mean embedding).
+
+Encoder: shared MLP 3->64->128, concat with its global max -> 256->1024, max-pool -> fc 512 (embedding).
+Decoder: fc 512->512->1024->3*n_points. Loss: Chamfer (squared). Augmentation as SPD: input = 2048 random
+of the 4096 surface samples, Gaussian jitter sigma 0.01 clipped at 0.02, random shift in [-0.02, 0.02]^3
+(applied to input and target). Points are NOCS frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .chamfer import chamfer_loss
+
+
+class PointAE(nn.Module):
+    """points (B, n, 3) -> (embedding (B, emb), reconstruction (B, n_points, 3))."""
+
+    def __init__(self, emb_dim: int = 512, n_points: int = 1024):
+        super().__init__()
+        self.n_points = n_points
+        self.conv1 = nn.Sequential(nn.Conv1d(3, 64, 1), nn.ReLU(), nn.Conv1d(64, 128, 1), nn.ReLU())
+        self.conv2 = nn.Sequential(nn.Conv1d(256, 256, 1), nn.ReLU(), nn.Conv1d(256, 1024, 1))
+        self.fc = nn.Linear(1024, emb_dim)
+        self.decoder = nn.Sequential(nn.Linear(emb_dim, 512), nn.ReLU(), nn.Linear(512, 1024), nn.ReLU(),
+                                     nn.Linear(1024, 3 * n_points))
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.conv1(x.transpose(1, 2))
+        g = f.max(2, keepdim=True).values.expand_as(f)
+        f = self.conv2(torch.cat([f, g], 1)).max(2).values
+        return self.fc(f)
+
+    def decode(self, emb: torch.Tensor) -> torch.Tensor:
+        return self.decoder(emb).view(-1, self.n_points, 3)
+
+    def forward(self, x):
+        e = self.encode(x)
+        return e, self.decode(e)
+
+
+def _augment(dense: torch.Tensor, targets: torch.Tensor, gen: torch.Generator, n_in: int = 2048):
+    B, N, _ = dense.shape
+    idx = torch.stack([torch.randperm(N, generator=gen)[:n_in] for _ in range(B)])
+    x = torch.gather(dense, 1, idx.unsqueeze(-1).expand(-1, -1, 3))
+    jitter = (torch.randn(x.shape, generator=gen) * 0.01).clamp(-0.02, 0.02)
+    shift = (torch.rand((B, 1, 3), generator=gen) * 0.04 - 0.02)
+    return x + jitter + shift, targets + shift
+
+
+def train_ae(dense: np.ndarray, targets: np.ndarray, epochs: int = 50, batch: int = 32, lr: float = 1e-4,
+             seed: int = 0, device=None, progress=None, n_in: int = 2048) -> tuple[PointAE, list[float]]:
+    """Train on all shapes. dense (m, 4096, 3), targets (m, n_points, 3) NOCS. Returns (model (eval), epoch losses).
+
+    ``n_in``: input points per shape (SPD: 2048). ``progress``: optional callable(epoch, loss) (e.g. a tqdm update). Deterministic on CPU for a given seed.
+    """
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    model = PointAE(n_points=targets.shape[1]).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    D = torch.as_tensor(np.asarray(dense), dtype=torch.float32)
+    T = torch.as_tensor(np.asarray(targets), dtype=torch.float32)
+    m = len(D)
+    losses = []
+    for ep in range(epochs):
+        model.train()
+        perm = torch.randperm(m, generator=gen)
+        total = 0.0
+        for s in range(0, m, batch):
+            b = perm[s:s + batch]
+            x, y = _augment(D[b], T[b], gen, n_in)
+            _, rec = model(x.to(device))
+            loss = chamfer_loss(rec, y.to(device))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(b)
+        losses.append(total / m)
+        if progress is not None:
+            progress(ep, losses[-1])
+    model.eval()
+    return model, losses
+
+
+@torch.no_grad()
+def category_prior(model: PointAE, dense: np.ndarray, n_in: int = 2048) -> np.ndarray:
+    """decoder(mean embedding) of one category's shapes: dense (m, 4096, 3) -> prior (n_points, 3) float64.
+
+    Embeddings use the first ``n_in`` points of a fixed (seed 0) permutation of each shape, no jitter.
+    """
+    device = next(model.parameters()).device
+    D = torch.as_tensor(np.asarray(dense), dtype=torch.float32)
+    idx = torch.randperm(D.shape[1], generator=torch.Generator().manual_seed(0))[:n_in]
+    emb = model.encode(D[:, idx].to(device)).mean(0, keepdim=True)
+    return model.decode(emb)[0].double().cpu().numpy()
