@@ -227,3 +227,14 @@ def test_models_load_in_the_nocs_frame(fixture):
 
             _, d, _ = trimesh.proximity.closest_point(mesh, coord[::7].astype(np.float64))
             assert np.median(d) < 0.006, (name, inst.model, np.median(d))  # 8-bit coords: 1/255 quantization
+
+
+def test_meta_instance_absent_from_mask_is_reported(tmp_path):
+    root = F.copy_root(tmp_path / "data")
+    meta = root / "Real" / "train" / "scene_1" / "0000_meta.txt"
+    meta.write_text(meta.read_text() + "9 1 bottle_red\n")
+    ds = open_dataset("real275", root, "train")
+    fr = next(f for f in ds.frames() if f.frame == "scene_1/0000")
+    assert [i.instance_id for i in fr.instances] == [1, 2, 3]
+    (s,) = [s for s in ds.skipped if s.path.endswith("0000_mask.png#9")]
+    assert s.kind == "filter" and "not visible in the mask" in s.reason

@@ -155,6 +155,8 @@ class NocsDataset(Dataset):
         lab, source = self._labels(name, P, meta, ids, depth)
         if lab is None:
             return None
+        for inst in sorted(set(i for i in meta if meta[i][1] != 0) - present):
+            self._skip(f"{P['mask']}#{inst}", f"instance in {P['meta'].name} not visible in the mask", "filter")
         for inst_id, reason, kind in lab.get("skipped", []):
             self._skip(f"{P['mask']}#{inst_id}", reason, kind)
         mug_framed = bool(lab.get("mug_meta_applied", self.labels_in_mug_frame if source == "label" else False))
@@ -269,8 +271,7 @@ class NocsDataset(Dataset):
             return None
         sel = ids == inst_id
         box = cv.mask_bbox_xyxy(sel)
-        if box is None:
-            self._skip(where, "annotated instance not visible in the mask", "filter")
+        if box is None:  # already reported by _load (in the meta, absent from the mask)
             return None
         n_valid = int((sel & (depth > 0)).sum())
         if n_valid < MIN_DEPTH_PIXELS:
