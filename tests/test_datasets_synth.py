@@ -97,3 +97,19 @@ def test_derived_poses_match_generator_labels(synth, tmp_path, name, split, mark
           f"translation {q[:, 1].round(3)} mm, scale {(100 * q[:, 2]).round(3)} %")
     assert len(errs) >= 0.8 * len(truth)
     assert q[0, 0] < 1.0 and q[0, 1] < 3.0 and q[0, 2] < 0.01
+
+
+@pytest.mark.parametrize("name,split,marker", [LAYOUTS[1], LAYOUTS[3]])
+def test_gts_matching_reproduces_the_labels(synth, tmp_path, name, split, marker):
+    """With the label pkls removed, poses come from gts matched to the mask instances: same as the labels."""
+    root = _find(synth, marker)
+    truth = {(f.frame, i.instance_id): i for f in open_dataset(name, root, split).frames() for i in f.instances}
+    copy = tmp_path / "data"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("*_label.pkl", "test_set"))
+    got = {(f.frame, i.instance_id): i for f in open_dataset(name, copy, split).frames() for i in f.instances
+           if f.label_source == "gts"}
+    assert got.keys() == truth.keys()
+    for k, g in got.items():
+        t = truth[k]
+        assert np.allclose(g.R, t.R, atol=1e-6) and np.allclose(g.t, t.t, atol=1e-6) and np.isclose(g.s, t.s)
+        assert g.handle_visible == t.handle_visible and g.index == t.index
