@@ -158,10 +158,10 @@ def sample_lights(rng: np.random.Generator) -> tuple[list, float]:
     col = np.clip(np.array([1.0 + warm, 1.0, 1.0 - warm]), 0, 1)
     az, el = rng.uniform(0, 2 * np.pi), rng.uniform(np.radians(35), np.radians(85))
     d_world = -np.array([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])  # shining downwards
-    lights = [("directional", col, d_world, float(rng.uniform(2.0, 4.5)))]
+    lights = [("directional", col, d_world, float(rng.uniform(1.5, 3.5)))]
     for _ in range(int(rng.integers(1, 3))):
         pos_w = np.array([rng.uniform(-1.5, 1.5), rng.uniform(1.0, 2.2), rng.uniform(-1.5, 1.5)])
-        lights.append(("point", _jitter(col, rng, 0.05), pos_w, float(rng.uniform(3.0, 10.0))))
+        lights.append(("point", _jitter(col, rng, 0.05), pos_w, float(rng.uniform(0.8, 3.0))))
     return lights, float(rng.uniform(0.2, 0.45))
 
 

@@ -64,7 +64,7 @@ SCALES: dict[str, Scale] = {
     "full": Scale(3, 60, 15, (7, 600), (6, 450), (2000, 10), (250, 10), (4, 100)),
 }
 
-_PNG = {"compress_level": 3}
+_PNG = {"compress_level": 1}
 _SPLIT_SEEDS = {"real_train": 1, "real_test": 2, "cam_train": 3, "cam_val": 4, "wild6d": 5}
 
 

@@ -177,28 +177,53 @@ def make_background(renderer: Renderer, key: str, rng: np.random.Generator) -> B
     return Background(key=key, hx=float(hx), hz=float(hz), room=room, textures=tex, tile=tile)
 
 
-def apply_textures(rgb: np.ndarray, bgmask: np.ndarray, Xw: np.ndarray, bg: Background) -> np.ndarray:
-    """Modulate background pixels of rgb (h, w, 3) float by their surface texture / its mean colour.
+def shade_background(room: np.ndarray, Xw: np.ndarray, bg: Background, lights_world: list, ambient: float,
+                     ) -> np.ndarray:
+    """Lit, textured colour (h, w, 3) float in [0, 255] of the room pixels (0 elsewhere).
 
-    bgmask (h, w) bool: pixels showing the room; Xw (h, w, 3) world points of the room surface there."""
-    out = rgb.copy()
-    x, y, z = Xw[..., 0], Xw[..., 1], Xw[..., 2]
+    room (h, w) bool: pixels showing the table/floor/walls; Xw (h, w, 3) their world points (m). Shading
+    follows pyrender's PBR diffuse term (linear albedo * (ambient + sum 0.96/pi * radiance * n.l)), then the
+    same 1/2.2 gamma, so background and GL-rendered objects share one look."""
+    h, w = room.shape
+    X = Xw[room].astype(np.float32)
+    x, y, z = X[:, 0], X[:, 1], X[:, 2]
     eps = 2e-3
-    top = bgmask & (np.abs(y) < eps)
-    floor = bgmask & (np.abs(y - FLOOR_Y) < eps)
-    side = bgmask & ~top & (y < eps) & (y > -TABLE_THICKNESS - eps) & ~floor
-    wall = bgmask & ~top & ~floor & ~side
-    along = np.where(np.abs(np.abs(x) - bg.room) < np.abs(np.abs(z) - bg.room), z, x)
+    top = np.abs(y) < eps
+    floor = np.abs(y - FLOOR_Y) < eps
+    side = ~top & ~floor & (y < eps) & (y > -TABLE_THICKNESS - eps) & (np.abs(x) < bg.hx + eps) \
+        & (np.abs(z) < bg.hz + eps)
+    wall = ~top & ~floor & ~side
+    on_x = np.abs(np.abs(x) - bg.room) < np.abs(np.abs(z) - bg.room)
+    n = np.zeros_like(X)
+    n[top | floor, 1] = 1.0
+    sx = side & (np.abs(np.abs(x) - bg.hx) < np.abs(np.abs(z) - bg.hz))
+    n[sx, 0] = np.sign(x[sx])
+    n[side & ~sx, 2] = np.sign(z[side & ~sx])
+    n[wall & on_x, 0] = -np.sign(x[wall & on_x])
+    n[wall & ~on_x, 2] = -np.sign(z[wall & ~on_x])
+    albedo = np.zeros_like(X)
+    along = np.where(on_x, z, x)
     for name, sel, u, v in (("top", top, x, z), ("floor", floor, x, z), ("side", side, x + z, y),
                             ("wall", wall, along, y)):
-        if not sel.any():
-            continue
-        img = bg.textures[name]
-        n = img.shape[0]
-        iu = (np.floor(u[sel] / bg.tile[name] * n).astype(np.int64)) % n
-        iv = (np.floor(v[sel] / bg.tile[name] * n).astype(np.int64)) % n
-        ratio = img[iv, iu].astype(np.float32) / np.maximum(img.reshape(-1, 3).mean(0), 1.0)
-        out[sel] = rgb[sel] * ratio
+        if sel.any():
+            img = bg.textures[name]
+            k = img.shape[0]
+            iu = np.floor(u[sel] / bg.tile[name] * k).astype(np.int64) % k
+            iv = np.floor(v[sel] / bg.tile[name] * k).astype(np.int64) % k
+            albedo[sel] = img[iv, iu] * np.float32(1 / 255.0)
+    light = np.full((len(X), 3), ambient, np.float32)
+    for kind, col, vec, inten in lights_world:
+        if kind == "directional":
+            L = (-np.asarray(vec, float) / np.linalg.norm(vec)).astype(np.float32)
+            nl = np.clip(n @ L, 0, None)
+            light += nl[:, None] * ((0.96 / np.pi) * inten * np.asarray(col, np.float32))[None]
+        else:
+            D = np.asarray(vec, np.float32)[None] - X
+            d2 = np.maximum(np.einsum("ij,ij->i", D, D), 1e-6)
+            nl = np.clip(np.einsum("ij,ij->i", n, D), 0, None) / (d2 * np.sqrt(d2))
+            light += nl[:, None] * ((0.96 / np.pi) * inten * np.asarray(col, np.float32))[None]
+    out = np.zeros((h, w, 3), np.float32)
+    out[room] = 255.0 * np.clip(albedo * light, 0, 1) ** np.float32(1 / 2.2)
     return out
 
 
@@ -346,19 +371,25 @@ def _rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
     return _RAYS[key]
 
 
-def _visible(renderer: Renderer, posed: list[Posed], K: np.ndarray):
-    """Nearest-surface depth (h, w) float32 m (0 = none) and ids (h, w) int32 (-1 = none) of posed objects,
-    each rendered alone (single-sampled) and composited by depth."""
-    h, w = renderer.height, renderer.width
-    best = np.full((h, w), np.inf, np.float32)
-    ids = np.full((h, w), -1, np.int32)
-    for i, o in enumerate(posed):
-        d = renderer.depth([o], K)
-        nearer = (d > 0) & (d < best)
-        best[nearer] = d[nearer]
-        ids[nearer] = i
-    best[ids < 0] = 0
-    return best, ids
+_BG_ID = 255
+
+
+def _ids_depth(renderer: Renderer, posed: list[Posed], bg_posed: Posed, K: np.ndarray):
+    """One single-sampled segmentation pass: nearest-surface depth (h, w) float32 m (0 = none) and ids
+    (h, w) int32: index into ``posed``, -2 = room/table, -1 = nothing.
+
+    Uses pyrender's SEG flag on the core Renderer's scene (the core has no ids-in-one-pass call)."""
+    from ..render.gl import set_msaa
+
+    renderer._setup(posed + [bg_posed], K, 0.01, 10.0)
+    set_msaa(renderer._r, 0)
+    seg = {renderer._nodes[o.key]: (i + 1, 0, 0) for i, o in enumerate(posed)}
+    seg[renderer._nodes[bg_posed.key]] = (_BG_ID, 0, 0)
+    col, depth = renderer._r.render(renderer.scene, flags=renderer.pr.RenderFlags.SEG, seg_node_map=seg)
+    code = col[..., 0].astype(np.int32)
+    ids = np.where(code == _BG_ID, -2, code - 1)
+    ids[depth <= 0] = -1
+    return np.ascontiguousarray(depth, dtype=np.float32), ids
 
 
 def render_frame(renderer: Renderer, placed: list[Placed], bg: Background, lights_world: list, ambient: float,
@@ -371,29 +402,28 @@ def render_frame(renderer: Renderer, placed: list[Placed], bg: Background, light
     keep = list(placed)
     for _ in range(len(placed) + 1):
         posed = [Posed(p.model.key, *object_pose(p, R_cw, c)) for p in keep]
-        odepth, ids = _visible(renderer, posed, K)
+        depth, ids = _ids_depth(renderer, posed, bg_posed, K)
         counts = np.bincount(ids[ids >= 0], minlength=len(keep))
         small = counts < MIN_VISIBLE_PX
         if not small.any():
             break
         keep = [p for p, sm in zip(keep, small) if not sm]
-    bg_depth = renderer.depth([bg_posed], K)
-    # the room in front of an object (never for objects on the table; guards coincident faces)
-    front = (ids >= 0) & (bg_depth > 0) & (bg_depth < odepth - 1e-4)
-    ids[front] = -1
-    depth = np.where(ids >= 0, odepth, bg_depth).astype(np.float32)
+    room = ids == -2
+    ids[room] = -1
     rays = _rays(K, w, h)
     coords = np.zeros((h, w, 3), np.float32)
     for i, o in enumerate(posed):
         sel = ids == i
         coords[sel] = cv.to_nocs(rays[sel] * depth[sel][:, None].astype(np.float64), o.s, o.R, o.t)
 
+    Xw = (rays * depth[..., None]) @ R_cw.astype(np.float32) + c.astype(np.float32)  # R_cw^T X + c
+    back = shade_background(room, Xw, bg, lights_world, ambient)
+    back = _contact_shadows(back, room, Xw, keep, lights_world)
+    mean_bg = back[room].mean(0) if room.any() else np.zeros(3)
+    # objects alone (4x MSAA, edges blend into the mean background colour), composited over the room
     lights = appearance.lights_in_camera(lights_world, R_cw, c)
-    rgb = renderer.rgb(posed + [bg_posed], K, lights, ambient=ambient).astype(np.float32)
-    room = (ids < 0) & (bg_depth > 0)
-    Xw = (rays * bg_depth[..., None]) @ R_cw.astype(np.float32) + c.astype(np.float32)  # R_cw^T X + c
-    rgb = apply_textures(rgb, room, Xw, bg)
-    rgb = _contact_shadows(rgb, room, Xw, keep, lights_world)
+    fg = renderer.rgb(posed, K, lights, ambient=ambient, bg_color=tuple(mean_bg)).astype(np.float32)
+    rgb = np.where((ids >= 0)[..., None], fg, back)
     rgb += rng.normal(0, 2.0, rgb.shape).astype(np.float32)
     rgb = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
@@ -413,7 +443,7 @@ def render_frame(renderer: Renderer, placed: list[Placed], bg: Background, light
     return FrameData(rgb=rgb, depth=depth, inst=inst, coords=coords, instances=out)
 
 
-def _contact_shadows(rgb, room, Xw, placed, lights_world, strength: float = 0.45):
+def _contact_shadows(rgb, room, Xw, placed, lights_world, strength: float = 0.4):
     """Darken table-top pixels around each object's footprint, offset away from the main (directional) light.
 
     room (h, w) bool background pixels, Xw (h, w, 3) their world points. Soft: computed on a 4x coarser grid."""
@@ -429,7 +459,7 @@ def _contact_shadows(rgb, room, Xw, placed, lights_world, strength: float = 0.45
         hgt = p.pos[1] * 2
         ctr = p.pos[[0, 2]] + 0.35 * hgt * shift
         dd = np.hypot(Xs[..., 0] - ctr[0], Xs[..., 2] - ctr[1])
-        f = np.clip((dd - 0.8 * r) / (0.9 * r + 0.3 * hgt), 0, 1)
+        f = np.clip((dd - 0.7 * r) / (0.5 * r + 0.25 * hgt), 0, 1)
         factor *= 1 - strength * (1 - f * f * (3 - 2 * f))
     full = np.repeat(np.repeat(factor, 4, 0), 4, 1)[:h, :w]
     top = room & (np.abs(Xw[..., 1]) < 2e-3)
