@@ -89,3 +89,18 @@ def test_clear_errors(tmp_path):
         write_exr(None, {"a": np.zeros((2, 3)), "b": np.zeros((3, 2))}, {})
     with pytest.raises(ExrError, match="cannot write"):
         write_exr(tmp_path / "nodir" / "x.exr", _channels(), META)
+
+
+def test_png_rgb_encoder_round_trips_through_pillow():
+    import io
+
+    from PIL import Image
+
+    from ivfc_tools.render.shards import encode_png_rgb
+
+    rng = np.random.default_rng(5)
+    for shape in ((1, 1, 3), (7, 13, 3), (64, 48, 3)):
+        img = rng.integers(0, 256, shape).astype(np.uint8)
+        back = np.asarray(Image.open(io.BytesIO(encode_png_rgb(img))))
+        assert back.dtype == np.uint8 and back.shape == shape
+        np.testing.assert_array_equal(back, img)

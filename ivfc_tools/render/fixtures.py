@@ -42,10 +42,10 @@ def fixture_models() -> dict[str, trimesh.Trimesh]:
     }
 
 
-def fixture_consensus() -> dict[str, trimesh.Trimesh]:
-    """One consensus mesh per fixture category (NOCS frame), unlike any instance model."""
+def fixture_consensus(categories=FIXTURE_CATEGORIES) -> dict[str, trimesh.Trimesh]:
+    """One consensus mesh (an ellipsoid, NOCS frame) per category, unlike any instance model."""
     out = {}
-    for i, cat in enumerate(FIXTURE_CATEGORIES):
+    for i, cat in enumerate(categories):
         m = trimesh.creation.icosphere(subdivisions=3)
         m.apply_scale([1.0, 0.6 + 0.3 * i, 0.9])
         out[cat] = nocs_normalize(m)
@@ -54,7 +54,7 @@ def fixture_consensus() -> dict[str, trimesh.Trimesh]:
 
 def write_priors(priors: Path, categories=FIXTURE_CATEGORIES) -> Path:
     priors = Path(priors)
-    cons = fixture_consensus()
+    cons = fixture_consensus(categories)
     for cat in categories:
         (priors / cat).mkdir(parents=True, exist_ok=True)
         cons[cat].export(priors / cat / "consensus.obj")

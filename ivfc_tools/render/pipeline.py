@@ -77,40 +77,58 @@ def consensus_path(priors: Path, category: str) -> Path:
 
 def load_consensus(priors: Path, category: str):
     """Consensus mesh (trimesh, NOCS frame) of a category; RenderError naming the file if missing/unusable."""
-    from ..meshio import MeshError, load_nocs_mesh
+    from ..prior.store import PriorStoreError
+    from ..prior.store import load_consensus as store_load
 
     try:
-        from ..prior.store import load_consensus as store_load  # the prior stage's reader, once it exists
-    except ImportError:
-        store_load = None
-    try:
-        if store_load is not None:
-            return store_load(priors, category)
-        path = consensus_path(priors, category)
-        if not path.is_file():
-            raise MeshError(path, f"missing consensus mesh for category {category!r} (run ivfc build-prior)")
-        return load_nocs_mesh(path, "nocs")
-    except RenderError:
-        raise
-    except (MeshError, OSError, ValueError, KeyError) as e:
-        raise RenderError(f"{e}" if str(priors) in str(e) else f"{priors}: priors for {category!r}: {e}") from None
+        mesh = store_load(priors, category)
+    except (PriorStoreError, OSError, ValueError) as e:
+        raise RenderError(str(e)) from None
+    if len(mesh.faces) == 0 or not np.isfinite(mesh.vertices).all():
+        raise RenderError(f"{consensus_path(priors, category)}: consensus mesh has no faces or non-finite vertices")
+    return mesh
 
 
 def priors_hash(priors: Path, categories) -> str:
-    """prior.store.manifest_hash when available, else sha256 over the consensus meshes used."""
-    try:
-        from ..prior.store import manifest_hash
+    """prior.store.manifest_hash (sha256 of PRIORS/manifest.json); for a priors folder without a manifest
+    (hand-made), 'consensus-sha256:' + sha256 over the consensus meshes used."""
+    from ..prior.store import PriorStoreError, manifest_hash
 
+    try:
         return manifest_hash(priors)
-    except ImportError:
+    except PriorStoreError:
         h = hashlib.sha256()
         for c in sorted(categories):
             h.update(c.encode())
             h.update(consensus_path(priors, c).read_bytes())
-        return h.hexdigest()
+        return "consensus-sha256:" + h.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------- worker
+class _Clock:
+    """Per-stage wall (perf_counter) and CPU (process_time, includes GL driver threads) seconds."""
+
+    def __init__(self):
+        self.wall = dict.fromkeys(STAGES, 0.0)
+        self.cpu = dict.fromkeys(STAGES, 0.0)
+        self._stage = None
+
+    def start(self, stage: str) -> None:
+        self._stage, self._w, self._c = stage, time.perf_counter(), time.process_time()
+
+    def stop(self) -> None:
+        self.wall[self._stage] += time.perf_counter() - self._w
+        self.cpu[self._stage] += time.process_time() - self._c
+
+    def totals(self) -> dict:
+        return {"wall": dict(self.wall), "cpu": dict(self.cpu)}
+
+    def add(self, other: dict) -> None:
+        for k in STAGES:
+            self.wall[k] += other["wall"][k]
+            self.cpu[k] += other["cpu"][k]
+
+
 class Worker:
     """One process's renderer: a backend sized (map, map), a mesh cache, and the per-frame render loop."""
 
@@ -163,8 +181,8 @@ class Worker:
         timings {stage: seconds})."""
         from .datasets.io import DatasetError, read_color, read_mask
 
-        tm = dict.fromkeys(STAGES, 0.0)
-        t0 = time.perf_counter()
+        tm = _Clock()
+        tm.start("read")
         out = []
         try:
             color = read_color(frame.color_path)
@@ -172,12 +190,13 @@ class Worker:
             if ids.shape != color.shape[:2]:
                 raise DatasetError(frame.mask_path, f"mask {ids.shape} and colour {color.shape[:2]} differ in size")
         except (DatasetError, OSError, ValueError) as e:
-            tm["read"] += time.perf_counter() - t0
-            return [(i, cv.sample_key(frame.frame, inst.index), None, f"corrupt frame: {e}") for i, inst in items], tm
-        tm["read"] += time.perf_counter() - t0
+            tm.stop()
+            skips = [(i, cv.sample_key(frame.frame, inst.index), None, f"corrupt frame: {e}") for i, inst in items]
+            return skips, tm.totals()
+        tm.stop()
         for i, inst in items:
             key = cv.sample_key(frame.frame, inst.index)
-            t1 = time.perf_counter()
+            tm.start("render")
             mkey, reason = self.model_key(inst)
             ckey, creason = self.consensus_key(inst.category)
             reason = reason or creason
@@ -187,14 +206,14 @@ class Worker:
                     sample = render_instance(self.backend, frame, inst, color, visible, self.params, mkey, ckey)
                 except ValueError as e:  # e.g. an empty bbox
                     reason = f"{frame.frame} #{inst.index}: {e}"
-            t2 = time.perf_counter()
-            tm["render"] += t2 - t1
+            tm.stop()
             if reason is not None:
                 out.append((i, key, None, reason))
                 continue
+            tm.start("encode")
             out.append((i, key, encode_sample(sample, self.params.half), None))
-            tm["encode"] += time.perf_counter() - t2
-        return out, tm
+            tm.stop()
+        return out, tm.totals()
 
     def close(self) -> None:
         self.backend.close()
@@ -206,6 +225,7 @@ _WORKER: Worker | None = None
 def _init_worker(backend: str, params: MapParams, priors: str) -> None:
     global _WORKER
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe: one render thread per worker, no oversubscription
     _WORKER = Worker(backend, params, Path(priors))
 
 
@@ -286,6 +306,9 @@ class RenderResult:
     skipped: list[dict]
     seconds: float
     timings: dict
+    """stage -> wall seconds (read/render/encode summed over workers; write in the main process)"""
+    cpu: dict
+    """stage -> CPU seconds (process_time of the process doing it, GL driver threads included)"""
 
     @property
     def rate(self) -> float:
@@ -326,7 +349,7 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
     ids = [i for j in todo for i in range(j * cfg.shard_size, min((j + 1) * cfg.shard_size, len(items)))]
     tasks = tasks_for(items, ids)
 
-    timings = dict.fromkeys(STAGES, 0.0)
+    clock = _Clock()
     rendered, skipped_now, n_samples = [], [], 0
     t_start = time.perf_counter()
     pool = None
@@ -346,20 +369,19 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
                    disable=not cfg.progress, dynamic_ncols=True)
         writer, cur, state = None, None, None
         for res, tm in results:
-            for k in ("read", "render", "encode"):
-                timings[k] += tm[k]
+            clock.add(tm)
             for i, key, members, reason in res:
                 j = i // cfg.shard_size
                 if j != cur:
                     if writer is not None:
-                        rendered.append(_close_shard(out, writer, state, timings))
+                        rendered.append(_close_shard(out, writer, state, clock))
                     cur = j
                     name = shard_name(cfg, j)
                     writer = ShardWriter(out / name)
                     last = min((j + 1) * cfg.shard_size, len(items))
                     state = {"name": name, "shard": j, "items": [j * cfg.shard_size, last], "samples": 0,
                              "skipped": []}
-                t0 = time.perf_counter()
+                clock.start("write")
                 if members is None:
                     f, inst = items[i]
                     state["skipped"].append({"key": key, "frame": f.frame, "index": int(inst.index),
@@ -368,10 +390,10 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
                     writer.add(key, members)
                     state["samples"] += 1
                     n_samples += 1
-                timings["write"] += time.perf_counter() - t0
+                clock.stop()
                 bar.update(1)
         if writer is not None:
-            rendered.append(_close_shard(out, writer, state, timings))
+            rendered.append(_close_shard(out, writer, state, clock))
         bar.close()
     except ShardError as e:
         raise RenderError(str(e)) from None
@@ -388,14 +410,14 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
         skipped_now += r["skipped"]
     manifest_path = _write_manifest(out, cfg, inv, n_shards, mine)
     return RenderResult(manifest_path, [r["name"] for r in rendered], [shard_name(cfg, j) for j in kept],
-                        n_samples, skipped_now, seconds, timings)
+                        n_samples, skipped_now, seconds, clock.wall, clock.cpu)
 
 
-def _close_shard(out: Path, writer: ShardWriter, state: dict, timings: dict) -> dict:
-    t0 = time.perf_counter()
+def _close_shard(out: Path, writer: ShardWriter, state: dict, clock: _Clock) -> dict:
+    clock.start("write")
     state["sha256"] = writer.close()
     _write_json_atomic(out / STATE_DIR / f"{state['name']}.json", state)
-    timings["write"] += time.perf_counter() - t0
+    clock.stop()
     return state
 
 

@@ -11,7 +11,9 @@ import hashlib
 import io
 import json
 import os
+import struct
 import tarfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +23,7 @@ from .. import conventions as cv
 from .exr import read_exr, write_exr
 
 PNG_COMPRESS_LEVEL = 1
-"""zlib level of the RGB crop PNGs: level 1 is ~4x faster than Pillow's default 6 for ~10% more bytes."""
+"""zlib level of the RGB crop PNGs (see :func:`encode_png_rgb`)."""
 TMP_SUFFIX = ".tmp"
 
 
@@ -29,13 +31,33 @@ class ShardError(OSError):
     """A shard that cannot be written or read; ``str(e)`` is one line naming the file."""
 
 
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+
+def encode_png_rgb(img: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
+    """(h, w, 3) uint8 -> standard 8-bit RGB PNG bytes: every row 'Up'-filtered, one zlib IDAT at ``level``.
+
+    2-3x faster than Pillow (whose adaptive per-row filter choice dominates its encode time) at ~10% more
+    bytes; any PNG decoder reads it (tested against Pillow).
+    """
+    h, w, c = img.shape
+    if c != 3:
+        raise ValueError(f"expected (h, w, 3), got {img.shape}")
+    a = np.ascontiguousarray(img, dtype=np.uint8).reshape(h, w * 3)
+    rows = np.empty((h, w * 3 + 1), np.uint8)
+    rows[:, 0] = 2  # filter type Up: byte - byte above (mod 256); first row has a zero row above
+    rows[0, 1:] = a[0]
+    np.subtract(a[1:], a[:-1], out=rows[1:, 1:])
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+            + _png_chunk(b"IDAT", zlib.compress(rows.tobytes(), level)) + _png_chunk(b"IEND", b""))
+
+
 def encode_sample(sample, half: bool) -> dict[str, bytes]:
     """maps.Sample -> member suffix -> bytes (``json``, ``maps.exr``, ``rgb.png``)."""
     meta_bytes = json.dumps(sample.meta, sort_keys=True, indent=None, separators=(",", ":")).encode()
     exr = write_exr(None, sample.channels, sample.meta, half=half)
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(sample.rgb)).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
-    return {cv.MEMBER_JSON: meta_bytes, cv.MEMBER_MAPS: exr, cv.MEMBER_RGB: buf.getvalue()}
+    return {cv.MEMBER_JSON: meta_bytes, cv.MEMBER_MAPS: exr, cv.MEMBER_RGB: encode_png_rgb(sample.rgb)}
 
 
 def sha256_file(path, chunk: int = 1 << 20) -> str:
