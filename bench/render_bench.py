@@ -49,7 +49,7 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     ap.add_argument("--instances", type=int, default=600)
     ap.add_argument("--workers", default="1,2")
-    ap.add_argument("--backend", default="egl")
+    ap.add_argument("--backend", default="raycast")
     ap.add_argument("--half", action="store_true")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")

@@ -45,7 +45,8 @@ def _with(opts):
 @click.command("render")
 @_with(_dataset_opts)
 @click.option("--out", type=click.Path(file_okay=False), required=True)
-@click.option("--backend", type=click.Choice(BACKENDS), default="egl", show_default=True)
+@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
+              help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True)
 @click.option("--map-size", type=click.IntRange(8), default=128, show_default=True)
 @click.option("--rgb-size", type=click.IntRange(8), default=256, show_default=True)
@@ -116,7 +117,8 @@ def preview(path, out, n):
 @_with(_dataset_opts)
 @click.option("--out", type=click.Path(file_okay=False), required=True)
 @click.option("--maps", default="ivfc", show_default=True, help="comma list of ivfc,nocs,ball")
-@click.option("--backend", type=click.Choice(BACKENDS), default="egl", show_default=True)
+@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
+              help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
 @click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
 def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, backend, ball_radius):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""

@@ -52,7 +52,7 @@ class RenderConfig:
     root: str
     priors: Path
     out: Path
-    backend: str = "egl"
+    backend: str = "raycast"
     workers: int = 1
     params: MapParams = field(default_factory=MapParams)
     shard_size: int = 1000

@@ -1,0 +1,77 @@
+"""``ivfc render`` end to end on ``ivfc synth --scale tiny`` data through the real dataset reader and the CLI."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+from click.testing import CliRunner
+
+from ivfc_tools import conventions as cv
+from ivfc_tools.render.shards import decode_members, read_shard
+
+synth_cli = pytest.importorskip("ivfc_tools.synth.cli")
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    data = root / "data"
+    r = subprocess.run([sys.executable, "-m", "ivfc_tools.cli", "synth", "--out", str(data), "--scale", "tiny",
+                        "--layouts", "real275", "--seed", "1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    from ivfc_tools.render.fixtures import write_priors
+
+    priors = write_priors(root / "PRIORS", cv.CATEGORIES)
+    return root, data, priors
+
+
+def test_cli_render_on_synth_maps_are_exact(synth):
+    from ivfc_tools.meshio import load_nocs_mesh
+    from ivfc_tools.prior.store import load_consensus
+    from ivfc_tools.render.cli import render
+    from ivfc_tools.render.datasets import open_dataset
+
+    root, data, priors = synth
+    out = root / "out"
+    r = CliRunner().invoke(render, ["--dataset", "real275", "--root", str(data), "--split", "test", "--priors",
+                                    str(priors), "--out", str(out), "--map-size", "64", "--rgb-size", "64"])
+    assert r.exit_code == 0, r.output
+    frames = list(open_dataset("real275", data, "test").frames())
+    n_inst = sum(len(f.instances) for f in frames)
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["totals"]["instances"] == n_inst and man["totals"]["samples"] == n_inst - len(man["skipped"])
+    assert man["totals"]["samples"] > 0
+    insts = {cv.sample_key(f.frame, i.index): i for f in frames for i in f.instances}
+    n_checked = 0
+    for s in man["shards"]:
+        for key, members in read_shard(out / s["name"]):
+            ch, meta, rgb = decode_members(members)
+            inst = insts[key]
+            Km = np.array(meta["crop"]["K_map"])
+            for m, mesh in (("nocs", load_nocs_mesh(inst.model_path, inst.model_kind)),
+                            ("ivfc", load_consensus(priors, inst.category))):
+                mask = ch[f"mask.{m}"] > 0.5
+                p = np.stack([ch[c] for c in cv.COORD_CHANNELS[m]], -1)[mask].astype(np.float64)
+                _, dist, _ = trimesh.proximity.closest_point(mesh, p)
+                assert dist.max() < 1e-4, (key, m, dist.max())
+                uv = cv.project(cv.to_camera(p, inst.s, inst.R, inst.t), Km)
+                vs, us = np.nonzero(mask)
+                assert np.abs(uv - np.stack([us + 0.5, vs + 0.5], 1)).max() < 2e-3
+            vis, nocs = ch["mask.visible"] > 0.5, ch["mask.nocs"] > 0.5
+            assert (vis & ~nocs).sum() <= max(0.05 * vis.sum(), 3)  # resampling edges only
+            n_checked += 1
+    assert n_checked == man["totals"]["samples"]
+
+
+def test_cli_errors_are_one_line(synth, tmp_path):
+    from ivfc_tools.render.cli import render
+
+    root, data, priors = synth
+    r = CliRunner().invoke(render, ["--dataset", "real275", "--root", str(data), "--split", "test", "--priors",
+                                    str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "consensus" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(render, ["--dataset", "real275", "--root", str(data), "--split", "nosuch", "--priors",
+                                    str(priors), "--out", str(tmp_path / "o2")])
+    assert r.exit_code != 0 and "Traceback" not in r.output
