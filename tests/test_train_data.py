@@ -1,4 +1,6 @@
 """Training data stages: crop geometry (eval crop and DZI), targets, seeding and worker-count independence."""
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -169,3 +171,19 @@ def test_mean_sizes_and_bad_input(shards, tmp_path):
         D.ShardDataset(str(bad))
     with pytest.raises(D.DataError, match="no such shard"):
         D.list_shards(str(tmp_path / "nothing-*.tar"))
+
+
+@pytest.mark.skipif(not os.environ.get("IVFC_TEST_SHARDS"), reason="set IVFC_TEST_SHARDS to shards of ivfc render")
+def test_real_render_shards_geometry():
+    """The same crop checks on shards made by the real pipeline (ivfc synth -> build-prior -> render)."""
+    for train in (False, True):
+        ds = D.ShardDataset(os.environ["IVFC_TEST_SHARDS"], input_size=64, train=train)
+        for s in ds:
+            _map_pixels_project_to_their_source_pixels(s)
+            if not train:
+                (cx, cy), w, h = D.bbox_center_size(s["meta"])
+                W, H = D.IMAGE_SIZES[s["dataset"]]
+                centre = s["coord2d"][:, 31:33, 31:33].mean(dim=(1, 2)).numpy()
+                np.testing.assert_allclose(centre, [2 * cx / W - 1, 2 * cy / H - 1], atol=1e-5)
+            R_back = allo_to_ego(s["R_allo"][None].double(), s["t"][None].double())[0]
+            np.testing.assert_allclose(R_back.numpy(), s["meta"]["R"], atol=1e-5)

@@ -131,3 +131,16 @@ def test_cli_train_eval_and_bad_input(data, tmp_path):
     r = CliRunner().invoke(main, ["eval", "--checkpoint", train_shards[0], "--shards", test_shards[0],
                                   "--out", str(tmp_path / "y")])
     assert r.exit_code != 0 and "checkpoint" in r.output
+
+
+def test_oracle_experiment_writes_table_and_plot(data, tmp_path):
+    from ivfc_tools.train.experiment import run_oracle
+    train_shards, test_shards = data
+    m = run_oracle(train_shards, test_shards, tmp_path / "o", maps=("nocs", "ball"), progress=False, iters=2,
+                   batch_size=4, workers=0, model_overrides=SMALL)
+    assert set(m) == {"nocs", "ball"}
+    doc = json.loads((tmp_path / "o" / "oracle.json").read_text())
+    assert set(doc["nocs"]["scale_agnostic"]) >= {"NIoU25", "10deg_0.2d", "0.5d"}
+    assert "GT ball" in (tmp_path / "o" / "oracle.md").read_text()
+    assert (tmp_path / "o" / "oracle.png").read_bytes()[:4] == b"\x89PNG"
+    assert T.load_checkpoint(tmp_path / "o" / "ball")["config"]["model"]["oracle"] == "ball"

@@ -16,6 +16,7 @@ from .trainer import TrainConfig, train
 
 MAPS = ("nocs", "ivfc", "ball")
 COLORS = {"nocs": "red", "ivfc": "blue", "ball": "green"}
+LABELS = {"nocs": "NOCS", "ivfc": "IVFC", "ball": "Ball"}
 
 
 def plot_oracle(metrics: dict[str, dict], path) -> None:
@@ -30,8 +31,8 @@ def plot_oracle(metrics: dict[str, dict], path) -> None:
         c = met["curves"]["scale_agnostic"]
         deg = c["degree_thresholds"][:-1]
         shift = [x for x in c["shift_thresholds"] if x is not None]
-        axes[0].plot(deg, c["degree"]["mean"][: len(deg)], color=COLORS.get(m), label=f"GT {m.upper()} map")
-        axes[1].plot(shift, c["shift"]["mean"][: len(shift)], color=COLORS.get(m), label=f"GT {m.upper()} map")
+        axes[0].plot(deg, c["degree"]["mean"][: len(deg)], color=COLORS.get(m), label=f"GT {LABELS[m]} map")
+        axes[1].plot(shift, c["shift"]["mean"][: len(shift)], color=COLORS.get(m), label=f"GT {LABELS[m]} map")
     axes[0].set_xlabel("rotation error threshold (°)")
     axes[1].set_xlabel("translation error threshold (t/s, fraction of d)")
     for ax in axes:
