@@ -121,7 +121,8 @@ def test_bad_inputs_one_line_errors_and_skips(tmp_path):
     (bad / "bottle" / "nan.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
     res = run(build_prior, ["--meshes", str(bad), "--layout", "flat", "--categories", "bottle",
                             "--method", "chamfer-mean", "--out", str(tmp_path / "o1")])
-    assert res.exit_code != 0 and "empty.obj" in res.output and len(res.output.strip().splitlines()) == 1
+    err = [ln for ln in res.output.replace("\r", "\n").splitlines() if ln.startswith("Error")]
+    assert res.exit_code != 0 and len(err) == 1 and "empty.obj: empty file" in err[0]
     assert not (tmp_path / "o1" / "manifest.json").exists()
     # broken spd file
     f = tmp_path / "x.npy"

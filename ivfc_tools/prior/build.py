@@ -178,8 +178,8 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
     priors: dict[str, np.ndarray] = {}
     extra: dict = {}
     if method == "import-spd":
-        inputs["spd_file"] = {"path": str(spd_file), "sha256": file_sha256(spd_file)}
         spd = load_spd_file(spd_file, n_points)
+        inputs["spd_file"] = {"path": str(spd_file), "sha256": file_sha256(spd_file)}
         for c in categories:
             priors[c] = recentre_to_nocs(spd[c]) if (c == "mug" and mug_frame == "nocs") else spd[c]
     elif method == "chamfer-mean":
