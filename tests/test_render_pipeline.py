@@ -11,11 +11,10 @@ import pytest
 from click.testing import CliRunner
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.render import shards as shards_mod
 from ivfc_tools.render.fixtures import make_scenes
 from ivfc_tools.render.maps import MapParams
 from ivfc_tools.render.pipeline import RenderConfig, RenderError, run_render
-from ivfc_tools.render.shards import decode_members, read_shard, sha256_file
+from ivfc_tools.render.shards import read_shard, sha256_file
 
 PARAMS = MapParams(map_size=48, rgb_size=64)
 
@@ -168,7 +167,7 @@ def test_bad_inputs(data, tmp_path, monkeypatch):
 
 
 def test_cli_commands(data, tmp_path):
-    from ivfc_tools.render.cli import export, inspect, preview
+    from ivfc_tools.render.cli import inspect, preview
 
     root, frames = data
     run_render(frames, _cfg(root, tmp_path / "o"))

@@ -75,3 +75,30 @@ def test_cli_errors_are_one_line(synth, tmp_path):
     r = CliRunner().invoke(render, ["--dataset", "real275", "--root", str(data), "--split", "nosuch", "--priors",
                                     str(priors), "--out", str(tmp_path / "o2")])
     assert r.exit_code != 0 and "Traceback" not in r.output
+
+
+def test_cli_export_givepose_paths_and_encoding(synth, tmp_path):
+    from PIL import Image
+
+    from ivfc_tools.render.cli import export
+    from ivfc_tools.render.datasets import open_dataset
+
+    root, data, priors = synth
+    out = tmp_path / "gp"
+    r = CliRunner().invoke(export, ["--format", "givepose", "--dataset", "real275", "--root", str(data), "--split",
+                                    "test", "--priors", str(priors), "--out", str(out), "--maps", "ivfc,nocs"])
+    assert r.exit_code == 0, r.output
+    f = list(open_dataset("real275", data, "test").frames())[0]
+    inst = f.instances[0]
+    p = out / "IVFC" / "Real" / "test" / f"{f.frame}_coor_{inst.index}.png"
+    assert p.is_file() and (out / "NOCS" / "Real" / "test" / f"{f.frame}_coor_{inst.index}.png").is_file()
+    img = np.asarray(Image.open(p))
+    assert img.shape == (f.height, f.width, 3)
+    fg = img[..., 0] > 0
+    assert 0 < fg.sum() < fg.size
+    # decoded colours are NOCS coordinates (pixel-exact agreement is tested in test_render_pipeline)
+    c = cv.decode_coord(img)[fg].astype(np.float64)
+    assert np.all(np.abs(c) <= 0.5 + 1 / 255)
+    r = CliRunner().invoke(export, ["--dataset", "real275", "--root", str(data), "--split", "test", "--priors",
+                                    str(priors), "--out", str(out), "--maps", "foo"])
+    assert r.exit_code != 0 and "foo" in r.output

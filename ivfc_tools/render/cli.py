@@ -129,7 +129,8 @@ def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, ba
     wanted = [m.strip() for m in maps.split(",") if m.strip()]
     bad = [m for m in wanted if m not in MAP_DIRS]
     if bad or not wanted:
-        raise click.BadParameter(f"unknown map(s) {', '.join(bad) or '(none)'}; use ivfc,nocs,ball", param_hint="--maps")
+        raise click.BadParameter(f"unknown map(s) {', '.join(bad) or '(none)'}; use ivfc,nocs,ball",
+                                 param_hint="--maps")
     frames, _ = _open_frames(dataset, root, split, cache_dir, mug_meta)
     try:
         for c in sorted({i.category for f in frames for i in f.instances}):

@@ -43,26 +43,24 @@ class Sample:
 
 
 def ball_coords(radius: float, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int,
-                height: int | None = None):
+                height: int | None = None, rays: np.ndarray | None = None):
     """Amodal (coords (h, w, 3) float32 NOCS, mask bool) of the sphere |p| = radius at pose (s, R, t); h = w if
-    height is None.
+    height is None. ``rays`` (h, w, 3): cv.pixel_rays(K, w, h) if already computed.
 
-    Ray X = λ d (d_z = 1) in NOCS: p = o + λ e with o = -R^T t / s, e = R^T d / s; nearest root of |p|^2 = r^2.
+    Ray X = λ d (d_z = 1); the hit solves |λ d - t|^2 = (r s)^2 (nearest root, λ > 0); p = R^T (λ d - t) / s.
     """
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).reshape(3)
-    d = cv.pixel_rays(K, width, width if height is None else height)
-    o = -(R.T @ t) / s
-    e = d @ R / s
-    a = np.einsum("...i,...i", e, e)
-    b = 2.0 * (e @ o)
-    c = float(o @ o) - radius * radius
+    d = cv.pixel_rays(K, width, width if height is None else height) if rays is None else rays
+    a = np.einsum("...i,...i", d, d)
+    b = -2.0 * (d @ t)
+    c = float(t @ t) - (radius * s) ** 2
     disc = b * b - 4.0 * a * c
     mask = disc >= 0
     lam = (-b - np.sqrt(np.where(mask, disc, 0.0))) / (2.0 * a)
     mask &= lam > 0
-    p = o + lam[..., None] * e
-    coords = np.where(mask[..., None], p, 0.0).astype(np.float32)
+    coords = np.zeros(d.shape, dtype=np.float32)
+    coords[mask] = ((lam[mask][:, None] * d[mask] - t) @ R) / s
     return coords, mask
 
 

@@ -337,7 +337,8 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
             raise RenderError(f"{out}: holds a render with other parameters ({', '.join(diff)}); use another --out")
         existing = sorted(p.name for p in out.glob(f"{cfg.dataset}-{cfg.split}-*.tar"))
         if existing and not cfg.resume and cfg.num_shards == 1:
-            raise RenderError(f"{out}: already has {len(existing)} shards; pass --resume to finish it or use another --out")
+            raise RenderError(f"{out}: already has {len(existing)} shards; pass --resume to finish it "
+                              "or use another --out")
     else:
         _write_json_atomic(pfile, inv)
 

@@ -40,18 +40,28 @@ class RaycastBackend:
 
     def resize(self, width: int, height: int) -> None:
         self.width, self.height = int(width), int(height)
+        self._ray_cache = None
+
+    def _rays(self, K: np.ndarray) -> np.ndarray:
+        """(h*w, 3) float32 camera rays (z = 1) through pixel centres, reused while K is unchanged."""
+        K = np.asarray(K, dtype=np.float64)
+        c = getattr(self, "_ray_cache", None)
+        if c is None or c[0].shape != K.shape or not np.array_equal(c[0], K):
+            d = cv.pixel_rays(K, self.width, self.height).reshape(-1, 3).astype(np.float32)
+            self._ray_cache = c = (K.copy(), d)
+        return c[1]
 
     def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray):
         """Amodal depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool of mesh ``key``."""
         scene, tri = self._scenes[key]
         h, w = self.height, self.width
-        d = cv.pixel_rays(K, w, h).reshape(-1, 3)
+        d = self._rays(K)
         R = np.asarray(R, dtype=np.float64)
         t = np.asarray(t, dtype=np.float64).reshape(3)
-        o = np.broadcast_to(-(R.T @ t) / s, d.shape)
-        dn = d @ R / s  # R^T d / s per row
-        rays = np.ascontiguousarray(np.concatenate([o, dn], axis=1), dtype=np.float32)
-        ans = scene.cast_rays(self._o3d.core.Tensor(rays))
+        rays = np.empty((h * w, 6), dtype=np.float32)
+        rays[:, :3] = -(R.T @ t) / s
+        np.matmul(d, (R / s).astype(np.float32), out=rays[:, 3:])  # row-wise R^T d / s
+        ans = scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
         lam = ans["t_hit"].numpy()
         mask = np.isfinite(lam)
         coords = np.zeros((h * w, 3), dtype=np.float32)
