@@ -222,3 +222,17 @@ def test_export_givepose_pngs(data, tmp_path):
     assert (fg != mask).mean() < 1e-4
     dec = cv.decode_coord(img)[mask]
     assert np.abs(dec - coords[mask]).max() <= 0.5 / 255 + 1e-6 + 1 / 255 * (coords[mask][:, 0] < -0.498).any()
+
+
+def test_cli_fails_when_nothing_can_be_rendered(data, tmp_path, monkeypatch):
+    import copy
+
+    from ivfc_tools.render import cli as rcli
+
+    root, frames = data
+    fr = copy.deepcopy(frames[:1])
+    fr[0].color_path = tmp_path / "missing_color.png"
+    monkeypatch.setattr(rcli, "_open_frames", lambda *a: (fr, []))
+    r = CliRunner().invoke(rcli.render, ["--dataset", "real275", "--root", str(root), "--split", "test", "--priors",
+                                         str(root / "PRIORS"), "--out", str(tmp_path / "o"), "--map-size", "32"])
+    assert r.exit_code != 0 and "no instance could be rendered" in r.output and "missing_color.png" in r.output

@@ -76,6 +76,8 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
         raise click.ClickException(str(e)) from None
     for sk in res.skipped:
         click.echo(f"skipped {sk['key']}: {sk['reason']}", err=True)
+    if res.shards_rendered and res.samples == 0:
+        raise click.ClickException(f"no instance could be rendered (first reason: {res.skipped[0]['reason']})")
     click.echo(f"{res.samples} samples in {len(res.shards_rendered)} new shards ({len(res.shards_kept)} kept) "
                f"in {res.seconds:.1f} s = {res.rate:.1f} instances/s; {len(res.skipped)} skipped; "
                f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}")
