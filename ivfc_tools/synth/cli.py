@@ -42,11 +42,17 @@ def _check_out(out: Path, overwrite: bool) -> None:
 @click.option("--layouts", "layouts", default=",".join(LAYOUTS), show_default=True,
               help="Comma list of layouts to write.")
 @click.option("--overwrite", is_flag=True, help="Replace a non-empty --out.")
-def synth(out: Path, scale: str, seed: int, layouts: str, overwrite: bool) -> None:
+@click.option("--workers", type=int, default=0, show_default=True,
+              help="Render processes (0 = auto: 1 for tiny, else up to 2); the files do not depend on it.")
+def synth(out: Path, scale: str, seed: int, layouts: str, overwrite: bool, workers: int) -> None:
     """Synthetic NOCS-category meshes and RGB-D frames in the exact REAL275/CAMERA25/Wild6D layouts."""
     if scale not in SCALES:
         raise click.ClickException(f"--scale: unknown scale {scale!r}; expected one of {', '.join(SCALES)}")
     layouts = _parse_layouts(layouts)
+    if workers < 0:
+        raise click.ClickException(f"--workers: must be >= 0, got {workers}")
+    if workers == 0:
+        workers = 1 if scale == "tiny" else max(1, min(2, os.cpu_count() or 1))
     from tqdm import tqdm
 
     from . import layouts as lay
@@ -61,7 +67,7 @@ def synth(out: Path, scale: str, seed: int, layouts: str, overwrite: bool) -> No
     try:
         total = lay.n_frames(SCALES[scale], layouts)
         with tqdm(total=total, desc="synth", unit="frame", disable=None) as bar:
-            info = lay.generate(tmp, scale, seed, layouts, progress=bar)
+            info = lay.generate(tmp, scale, seed, layouts, progress=bar, workers=workers)
         old = None
         if out.exists():
             old = Path(tempfile.mkdtemp(prefix=out.name + ".old-", dir=out.parent))

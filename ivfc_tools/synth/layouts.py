@@ -60,7 +60,7 @@ class Scale:
 
 SCALES: dict[str, Scale] = {
     "tiny": Scale(1, 1, 1, (1, 2), (1, 2), (1, 2), (1, 2), (1, 1)),
-    "small": Scale(2, 5, 2, (5, 30), (2, 20), (15, 10), (4, 10), (1, 8)),
+    "small": Scale(2, 6, 2, (5, 40), (2, 25), (20, 10), (5, 10), (1, 8)),
     "full": Scale(3, 60, 15, (7, 600), (6, 450), (2000, 10), (250, 10), (4, 100)),
 }
 
@@ -208,7 +208,7 @@ def _write_nocs_frame(prefix: Path, fd: scene.FrameData, depth_png: np.ndarray, 
 
 
 class Writer:
-    """Renders and writes the frames of the requested layouts, one frame at a time in a fixed order."""
+    """Renders and writes units of work (a REAL275/CAMERA25 scene, the Wild6D videos of one category)."""
 
     def __init__(self, root: Path, seed: int, sc: Scale, pools: dict, progress=None):
         from ..render.core import Renderer
@@ -226,13 +226,15 @@ class Writer:
         self._bg += 1
         return scene.make_background(self.renderer, f"bg/{self._bg}", rng)
 
-    def _nocs_split(self, kind: str, split: str, pool_name: str, n_scenes: int, n_frames: int) -> None:
+    def nocs_scene(self, kind: str, split: str, si: int, n_frames: int) -> int:
+        """Render and write scene ``si`` (n_frames views) of a REAL275 ('real') or CAMERA25 ('camera') split."""
         real = kind == "real"
+        pool_name = {("real", "train"): "real_train", ("real", "test"): "real_test"}.get((kind, split), split)
         K = cv.REAL275_K if real else cv.CAMERA25_K
         test = split in ("test", "val")
         sid = _SPLIT_SEEDS[("real_" if real else "cam_") + split]
         self.renderer.resize(*cv.NOCS_IMAGE_SIZE)
-        for si in range(n_scenes):
+        for si in (si,):
             rng = np.random.default_rng([self.seed, sid, si])
             bg = self._background(rng)
             placed = _scene_objects(self.pools[pool_name], rng, bg, fixed_size=real)
@@ -265,21 +267,15 @@ class Writer:
                         image_path = f"data/camera/val/{si:05d}/{fi:04d}"
                     write_pkl(gdir / name, _gts(fd, image_path))
                 self._tick()
+        return n_frames
 
-    def real275(self) -> None:
-        self._nocs_split("real", "train", "real_train", *self.sc.real_train)
-        self._nocs_split("real", "test", "real_test", *self.sc.real_test)
-
-    def camera25(self) -> None:
-        self._nocs_split("camera", "train", "train", *self.sc.cam_train)
-        self._nocs_split("camera", "val", "val", *self.sc.cam_val)
-
-    def wild6d(self) -> None:
+    def wild6d_category(self, ci: int) -> int:
+        """Render and write the Wild6D videos of category ci (conventions.WILD6D_CATEGORIES) + its test list."""
         n_videos, n_frames = self.sc.wild6d
         w, h = cv.WILD6D_IMAGE_SIZE
         self.renderer.resize(w, h)
         base = self.root / "Wild6D"
-        for ci, cat in enumerate(cv.WILD6D_CATEGORIES):
+        for ci, cat in ((ci, cv.WILD6D_CATEGORIES[ci]),):
             pool = [m for m in self.pools["real_test"] if m.category == cat]
             lines = []
             for vi in range(n_videos):
@@ -327,25 +323,57 @@ class Writer:
                 write_pkl(pdir / f"{cat}-{seq}-{obj}.pkl", {"annotations": anns})
             (base / "test_set").mkdir(parents=True, exist_ok=True)
             (base / "test_set" / f"test_list_{cat}.txt").write_text("".join(x + "\n" for x in lines))
+        return n_videos * n_frames
 
     def close(self) -> None:
         self.renderer.close()
 
 
+def work_units(sc: Scale, layouts) -> list[tuple]:
+    """Independent units of work in a fixed order: ('nocs', kind, split, scene, n_frames) | ('wild6d', ci)."""
+    units: list[tuple] = []
+    if "real275" in layouts:
+        for split, (n_sc, n_fr) in (("train", sc.real_train), ("test", sc.real_test)):
+            units += [("nocs", "real", split, si, n_fr) for si in range(n_sc)]
+    if "camera25" in layouts:
+        for split, (n_sc, n_fr) in (("train", sc.cam_train), ("val", sc.cam_val)):
+            units += [("nocs", "camera", split, si, n_fr) for si in range(n_sc)]
+    if "wild6d" in layouts:
+        units += [("wild6d", ci) for ci in range(len(cv.WILD6D_CATEGORIES))]
+    return units
+
+
+def _run_unit(w: Writer, unit: tuple) -> int:
+    if unit[0] == "nocs":
+        return w.nocs_scene(*unit[1:])
+    return w.wild6d_category(unit[1])
+
+
+_WORKER: Writer | None = None
+
+
+def _worker_init(root: str, seed: int, scale: str, layouts) -> None:
+    global _WORKER
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _WORKER = Writer(Path(root), seed, SCALES[scale], make_models(seed, SCALES[scale], layouts))
+
+
+def _worker_run(unit: tuple) -> int:
+    return _run_unit(_WORKER, unit)
+
+
 def n_frames(sc: Scale, layouts) -> int:
     """Total frames a run writes (for the progress bar)."""
-    n = 0
-    if "real275" in layouts:
-        n += sc.real_train[0] * sc.real_train[1] + sc.real_test[0] * sc.real_test[1]
-    if "camera25" in layouts:
-        n += sc.cam_train[0] * sc.cam_train[1] + sc.cam_val[0] * sc.cam_val[1]
-    if "wild6d" in layouts:
-        n += len(cv.WILD6D_CATEGORIES) * sc.wild6d[0] * sc.wild6d[1]
-    return n
+    return sum(u[4] if u[0] == "nocs" else sc.wild6d[0] * sc.wild6d[1] for u in work_units(sc, layouts))
 
 
-def generate(root: Path, scale: str, seed: int, layouts, progress=None) -> dict:
-    """Write meshes and frames of ``layouts`` under ``root`` (an existing, empty directory)."""
+def generate(root: Path, scale: str, seed: int, layouts, progress=None, workers: int = 1) -> dict:
+    """Write meshes and frames of ``layouts`` under ``root`` (an existing, empty directory).
+
+    Every scene/video is seeded by (seed, split, index) alone, so the files do not depend on ``workers``
+    (processes started with 'spawn', one GL context each)."""
     sc = SCALES[scale]
     root = Path(root)
     pools = make_models(seed, sc, layouts)
@@ -356,11 +384,22 @@ def generate(root: Path, scale: str, seed: int, layouts, progress=None) -> dict:
     for split in ("train", "val"):
         for m in pools.get(split, []):
             write_camera_model(root, split, m)
-    w = Writer(root, seed, sc, pools, progress)
-    try:
-        for name in LAYOUTS:
-            if name in layouts:
-                getattr(w, name)()
-    finally:
-        w.close()
+    units = work_units(sc, layouts)
+    if workers <= 1 or len(units) < 2:
+        w = Writer(root, seed, sc, pools)
+        try:
+            for u in units:
+                n = _run_unit(w, u)
+                if progress is not None:
+                    progress.update(n)
+        finally:
+            w.close()
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(str(root), seed, scale, tuple(layouts))) as pool:
+            for n in pool.imap_unordered(_worker_run, units):
+                if progress is not None:
+                    progress.update(n)
     return {"frames": n_frames(sc, layouts), "models": sum(len(v) for v in pools.values())}
