@@ -44,13 +44,22 @@ def _sphere_map(R, t, s, K, center, size, M, radius):
     return p * mask, mask
 
 
-def make_batch(B=4, S=128, M=64, seed=0):
+def make_batch(B=4, S=128, M=64, seed=0, upright=False):
     """A synthetic batch that follows the data contract with consistent geometry (sphere maps ray-cast from the
-    pose; NOCS/IVFC/Ball maps are spheres of radius 0.35/0.32/0.3; RGB is the NOCS map upsampled)."""
+    pose; NOCS/IVFC/Ball maps are spheres of radius 0.35/0.32/0.3; RGB is the NOCS map upsampled).
+    upright: R = Rx(tilt) Ry(yaw), yaw within +-45 deg, tilt within 20..70 deg (a tabletop view), else uniform."""
     g = torch.Generator().manual_seed(seed)
     cls = torch.randint(1, 7, (B,), generator=g)
     sym = torch.tensor([C.category_of(int(c)) in C.SYMMETRIC for c in cls])
-    R = _rotations(B, g)
+    if upright:
+        yaw = (torch.rand(B, generator=g) * 2 - 1) * math.radians(45)
+        tilt = torch.rand(B, generator=g) * math.radians(50) + math.radians(20)
+        c, s_ = torch.cos(tilt), torch.sin(tilt)
+        o, l = torch.zeros(B), torch.ones(B)
+        Rx = torch.stack((torch.stack((l, o, o), -1), torch.stack((o, c, -s_), -1), torch.stack((o, s_, c), -1)), -2)
+        R = Rx @ G.y_rotation(yaw)
+    else:
+        R = _rotations(B, g)
     t = torch.stack([torch.rand(B, generator=g) * 0.2 - 0.1, torch.rand(B, generator=g) * 0.2 - 0.1,
                      torch.rand(B, generator=g) * 0.4 + 0.6], 1)
     s = torch.rand(B, generator=g) * 0.15 + 0.15

@@ -54,7 +54,7 @@ class ModelConfig:
     pose_fc: tuple = (1024, 256)
     size_hidden: int = 128
     size_dropout: float = 0.2
-    z_site_init: float = 9.0              # initial z_site bias (~ 1.5 * f * projected extent / map_size)
+    z_site_init: float = 9.0              # initial z_site bias at map_size 64 (~1.5 f extent/64); scaled by 64/M
     drop_path_rate: float = 0.0
     # loss weights (losses.py); map weights are zeroed by the no-nocs / no-ivfc variants
     w_rot: float = 1.0
@@ -92,7 +92,7 @@ class ModelConfig:
 
 PRESETS = {
     "paper": dict(backbone="convnext-base", input_size=256),
-    "cpu-small": dict(backbone="resnet-small", input_size=128, head_channels=64, enc_channels=(32, 32, 64),
+    "cpu-small": dict(backbone="resnet-small", input_size=128, head_channels=32, enc_channels=(32, 32, 64),
                       fuse_channels=64, vit_dim=64, vit_depth=2, pose_channels=64, pose_fc=(256, 128),
                       size_hidden=64),
 }
@@ -204,7 +204,7 @@ class PatchPnP(nn.Module):
             nn.init.zeros_(lin.bias)
         with torch.no_grad():
             self.fc_r.bias.copy_(torch.tensor([1.0, 0, 0, 0, 1, 0]))
-            self.fc_z[-1].bias.fill_(z_init)
+            self.fc_z[-1].bias.fill_(z_init * 64.0 / map_size)
 
     def forward(self, x):
         h = self.fc1(self.convs(x).flatten(1))
