@@ -90,9 +90,11 @@ def test_eval_writes_valid_pkls_the_metrics_accept(data, tmp_path):
     assert evaluate(results)["scale_agnostic"] == m["scale_agnostic"]   # the pkls hold what was scored
     md = (tmp_path / "ev" / "metrics.md").read_text()
     assert "GT metric scale" in md
-    # the untrained network: a different prediction from the same initialization
-    mu = evaluate_checkpoint(run, test_shards, tmp_path / "ev0", untrained=True, progress=False)
-    assert mu["counts"]["images"] == 3
+    # with the untrained network (same initialization) as a second row of the report
+    evaluate_checkpoint(run, test_shards, tmp_path / "ev0", with_untrained=True, progress=False)
+    doc = json.loads((tmp_path / "ev0" / "metrics.json").read_text())
+    assert set(doc["rows"]) == {"untrained"} and "| untrained |" in (tmp_path / "ev0" / "metrics.md").read_text()
+    assert len(list((tmp_path / "ev0" / "untrained" / "results").glob("*.pkl"))) == 3
 
 
 def test_results_from_gt_predictions_score_100(data):

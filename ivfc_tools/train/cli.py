@@ -57,10 +57,11 @@ def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, w
               help="Evaluate the NOCS results pkls in this directory instead.")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @click.option("--untrained", is_flag=True, help="Evaluate the checkpoint's network at initialization.")
+@click.option("--with-untrained", is_flag=True, help="Also evaluate it at initialization and show both rows.")
 @click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True)
 @click.option("--workers", type=click.IntRange(0), default=0, show_default=True)
 @click.option("--quiet", is_flag=True)
-def eval_(checkpoint, shards, results_dir, out, untrained, batch_size, workers, quiet):
+def eval_(checkpoint, shards, results_dir, out, untrained, with_untrained, batch_size, workers, quiet):
     """Evaluate a checkpoint on test shards (GT boxes, GT metric scale), or any NOCS results pkls (--results)."""
     from .evaluate import evaluate_checkpoint, evaluate_dir
     if (checkpoint is None) == (results_dir is None):
@@ -70,7 +71,7 @@ def eval_(checkpoint, shards, results_dir, out, untrained, batch_size, workers, 
     try:
         if checkpoint is not None:
             m = evaluate_checkpoint(checkpoint, shards, out, untrained=untrained, batch_size=batch_size,
-                                    workers=workers, progress=not quiet)
+                                    workers=workers, progress=not quiet, with_untrained=with_untrained)
         else:
             m = evaluate_dir(results_dir, out)
     except _ERRORS as e:

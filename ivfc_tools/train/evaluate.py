@@ -111,11 +111,18 @@ def load_model(checkpoint, untrained: bool = False, device=None):
 
 
 def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_size: int = 32, workers: int = 0,
-                        rows: dict | None = None, device=None, progress: bool = True) -> dict:
+                        rows: dict | None = None, device=None, progress: bool = True,
+                        with_untrained: bool = False) -> dict:
     """Predict every instance of the test shards, write results pkls per frame and the metrics report into ``out``.
 
     checkpoint : a run directory or its checkpoint.pt. Returns the metrics dict (metrics.evaluate format).
+    ``with_untrained``: first evaluate the same network at initialization into ``out/untrained`` and show it as a
+    row ("untrained") of the trained report's tables.
     """
+    if with_untrained and not untrained:
+        mu = evaluate_checkpoint(checkpoint, shards, Path(out) / "untrained", untrained=True, batch_size=batch_size,
+                                 workers=workers, device=device, progress=progress)
+        rows = {"untrained": mu, **(rows or {})}
     device = pick_device(device)
     model, config = load_model(checkpoint, untrained, device)
     mcfg = model.cfg
