@@ -165,3 +165,24 @@ def test_resampling_conventions():
         assert d.max() <= 1
     with pytest.raises(ValueError, match="empty bbox"):
         crop_box((3, 3, 3, 9), 2.0)
+
+
+def test_raycast_bounding_sphere_culling_is_exact(scenes):
+    """Casting only rays that meet the mesh's bounding sphere gives the same hits as casting every ray."""
+    be = make_backend("raycast", 64, 64)
+    for name, m in fixture_models().items():
+        be.add_mesh(name, m)
+    n = 0
+    for f in scenes:
+        for inst in f.instances:
+            K = crop_box(inst.bbox_xyxy, 1.2).K(f.K, 64)  # tight crop: the sphere test culls little, edges matter
+            d, c, m = be.object_coords(inst.model, inst.s, inst.R, inst.t, K)
+            scene, tri, r = be._scenes[inst.model]
+            be._scenes[inst.model] = (scene, tri, 1e9)  # a sphere containing everything: no culling
+            d2, c2, m2 = be.object_coords(inst.model, inst.s, inst.R, inst.t, K)
+            be._scenes[inst.model] = (scene, tri, r)
+            np.testing.assert_array_equal(m, m2)
+            np.testing.assert_array_equal(c, c2)
+            np.testing.assert_array_equal(d, d2)
+            n += m.sum()
+    assert n > 1000

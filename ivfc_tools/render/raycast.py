@@ -36,7 +36,8 @@ class RaycastBackend:
         scene = o3d.t.geometry.RaycastingScene(nthreads=1)
         scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
         tri = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]  # (m, 3, 3)
-        self._scenes[key] = (scene, tri)
+        radius = float(np.linalg.norm(np.asarray(mesh.vertices, dtype=np.float64), axis=1).max())
+        self._scenes[key] = (scene, tri, radius * (1.0 + 1e-4) + 1e-6)
 
     def resize(self, width: int, height: int) -> None:
         self.width, self.height = int(width), int(height)
@@ -53,26 +54,34 @@ class RaycastBackend:
 
     def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray):
         """Amodal depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool of mesh ``key``."""
-        scene, tri = self._scenes[key]
+        scene, tri, radius = self._scenes[key]
         h, w = self.height, self.width
         d = self._rays(K)
         R = np.asarray(R, dtype=np.float64)
         t = np.asarray(t, dtype=np.float64).reshape(3)
-        rays = np.empty((h * w, 6), dtype=np.float32)
-        rays[:, :3] = -(R.T @ t) / s
-        np.matmul(d, (R / s).astype(np.float32), out=rays[:, 3:])  # row-wise R^T d / s
-        ans = scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
-        lam = ans["t_hit"].numpy()
-        mask = np.isfinite(lam)
+        # Only rays that meet the mesh's bounding sphere (centre t, radius r s in the camera) can hit it: cast
+        # those (about a third of a crop grid), exactly the same hits as casting all.
+        dt = d @ t.astype(np.float32)
+        near = (d * d).sum(1) * (float(t @ t) - (radius * s) ** 2) <= dt * dt
+        near &= dt > 0
+        idx = np.flatnonzero(near)
         coords = np.zeros((h * w, 3), dtype=np.float32)
         depth = np.zeros(h * w, dtype=np.float32)
-        if mask.any():
-            pid = ans["primitive_ids"].numpy()[mask].astype(np.int64)
-            uv = ans["primitive_uvs"].numpy()[mask].astype(np.float64)
+        mask = np.zeros(h * w, dtype=bool)
+        if len(idx):
+            rays = np.empty((len(idx), 6), dtype=np.float32)
+            rays[:, :3] = -(R.T @ t) / s
+            np.matmul(d[idx], (R / s).astype(np.float32), out=rays[:, 3:])  # row-wise R^T d / s
+            ans = scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
+            hit = np.isfinite(ans["t_hit"].numpy())
+            sel = idx[hit]
+            mask[sel] = True
+            pid = ans["primitive_ids"].numpy()[hit].astype(np.int64)
+            uv = ans["primitive_uvs"].numpy()[hit].astype(np.float64)
             T = tri[pid]
             p = (1.0 - uv[:, :1] - uv[:, 1:]) * T[:, 0] + uv[:, :1] * T[:, 1] + uv[:, 1:] * T[:, 2]
-            coords[mask] = p
-            depth[mask] = (p @ R.T * s + t)[:, 2]
+            coords[sel] = p
+            depth[sel] = (p @ R.T * s + t)[:, 2]
         return depth.reshape(h, w), coords.reshape(h, w, 3), mask.reshape(h, w)
 
     def close(self) -> None:
