@@ -236,3 +236,38 @@ def test_cli_fails_when_nothing_can_be_rendered(data, tmp_path, monkeypatch):
     r = CliRunner().invoke(rcli.render, ["--dataset", "real275", "--root", str(root), "--split", "test", "--priors",
                                          str(root / "PRIORS"), "--out", str(tmp_path / "o"), "--map-size", "32"])
     assert r.exit_code != 0 and "no instance could be rendered" in r.output and "missing_color.png" in r.output
+
+
+def test_mug_meta_instances_render_the_same_physical_object(data):
+    """A mug given in SPD's re-centred frame (pose and model both transformed) has the same depth as the original."""
+    import copy
+
+    from ivfc_tools.render.datasets.labels import apply_mug_meta
+    from ivfc_tools.render.pipeline import Worker
+
+    root, frames = data
+    f = frames[0]
+    w = Worker("raycast", PARAMS, root / "PRIORS")
+    shift, scale = np.array([0.05, -0.02, 0.01]), 1.3
+    for inst in f.instances[:2]:
+        moved = copy.deepcopy(inst)
+        moved.s, moved.R, moved.t = apply_mug_meta(inst.s, inst.R, inst.t, shift, scale)
+        moved.mug_shift, moved.mug_scale = shift, scale
+        (a,), _ = w.process(f, [(0, inst)])
+        (b,), _ = w.process(f, [(0, moved)])
+        da = read_exr_pair(a[2])
+        db = read_exr_pair(b[2])
+        cov = da["mask.nocs"] > 0.5
+        assert cov.sum() > 50 and np.array_equal(cov, db["mask.nocs"] > 0.5)
+        assert np.abs(da["depth.Z"] - db["depth.Z"]).max() < 1e-5
+        # and the NOCS coordinates are those of the re-centred model: p' = scale (p + shift)
+        pa = np.stack([da[c] for c in cv.COORD_CHANNELS["nocs"]], -1)[cov]
+        pb = np.stack([db[c] for c in cv.COORD_CHANNELS["nocs"]], -1)[cov]
+        assert np.abs(scale * (pa + shift) - pb).max() < 1e-4  # float32 rays: same surface point to ~1e-5
+    w.close()
+
+
+def read_exr_pair(members):
+    from ivfc_tools.render.exr import read_exr
+
+    return read_exr(members[cv.MEMBER_MAPS])[0]
