@@ -234,39 +234,38 @@ class Writer:
         test = split in ("test", "val")
         sid = _SPLIT_SEEDS[("real_" if real else "cam_") + split]
         self.renderer.resize(*cv.NOCS_IMAGE_SIZE)
-        for si in (si,):
-            rng = np.random.default_rng([self.seed, sid, si])
-            bg = self._background(rng)
-            placed = _scene_objects(self.pools[pool_name], rng, bg, fixed_size=real)
-            lights, ambient = appearance.sample_lights(rng)
+        rng = np.random.default_rng([self.seed, sid, si])
+        bg = self._background(rng)
+        placed = _scene_objects(self.pools[pool_name], rng, bg, fixed_size=real)
+        lights, ambient = appearance.sample_lights(rng)
+        if real:
+            sdir = self.root / "Real" / split / f"scene_{si + 1}"
+        else:
+            sdir = self.root / "CAMERA" / split / f"{si:05d}"
+        sdir.mkdir(parents=True, exist_ok=True)
+        for fi in range(n_frames):
+            R_cw, c = scene.sample_camera(placed, K, *cv.NOCS_IMAGE_SIZE, rng)
+            fd = scene.render_frame(self.renderer, placed, bg, lights, ambient, R_cw, c, K, rng)
+            ms = [i.placed.model for i in fd.instances]
             if real:
-                sdir = self.root / "Real" / split / f"scene_{si + 1}"
+                meta = [f"{i.placed.inst_id} {m.class_id} {m.name}" for i, m in zip(fd.instances, ms)]
+                depth_png = _depth_noise(fd.depth, rng)
             else:
-                sdir = self.root / "CAMERA" / split / f"{si:05d}"
-            sdir.mkdir(parents=True, exist_ok=True)
-            for fi in range(n_frames):
-                R_cw, c = scene.sample_camera(placed, K, *cv.NOCS_IMAGE_SIZE, rng)
-                fd = scene.render_frame(self.renderer, placed, bg, lights, ambient, R_cw, c, K, rng)
-                ms = [i.placed.model for i in fd.instances]
+                meta = [f"{i.placed.inst_id} {m.class_id} {cv.SYNSETS[m.category]} {m.name}"
+                        for i, m in zip(fd.instances, ms)]
+                depth_png = cv.encode_camera_depth(np.clip(np.rint(fd.depth * 1000), 0, 65535))
+            _write_nocs_frame(sdir / f"{fi:04d}", fd, depth_png, meta, _label(fd, [m.name for m in ms], test))
+            if test:
+                gdir = self.root / "gts" / ("real_test" if real else "val")
+                gdir.mkdir(parents=True, exist_ok=True)
                 if real:
-                    meta = [f"{i.placed.inst_id} {m.class_id} {m.name}" for i, m in zip(fd.instances, ms)]
-                    depth_png = _depth_noise(fd.depth, rng)
+                    name = f"results_real_test_scene_{si + 1}_{fi:04d}.pkl"
+                    image_path = f"data/real/test/scene_{si + 1}/{fi:04d}"
                 else:
-                    meta = [f"{i.placed.inst_id} {m.class_id} {cv.SYNSETS[m.category]} {m.name}"
-                            for i, m in zip(fd.instances, ms)]
-                    depth_png = cv.encode_camera_depth(np.clip(np.rint(fd.depth * 1000), 0, 65535))
-                _write_nocs_frame(sdir / f"{fi:04d}", fd, depth_png, meta, _label(fd, [m.name for m in ms], test))
-                if test:
-                    gdir = self.root / "gts" / ("real_test" if real else "val")
-                    gdir.mkdir(parents=True, exist_ok=True)
-                    if real:
-                        name = f"results_real_test_scene_{si + 1}_{fi:04d}.pkl"
-                        image_path = f"data/real/test/scene_{si + 1}/{fi:04d}"
-                    else:
-                        name = f"results_val_{si:05d}_{fi:04d}.pkl"
-                        image_path = f"data/camera/val/{si:05d}/{fi:04d}"
-                    write_pkl(gdir / name, _gts(fd, image_path))
-                self._tick()
+                    name = f"results_val_{si:05d}_{fi:04d}.pkl"
+                    image_path = f"data/camera/val/{si:05d}/{fi:04d}"
+                write_pkl(gdir / name, _gts(fd, image_path))
+            self._tick()
         return n_frames
 
     def wild6d_category(self, ci: int) -> int:
@@ -275,54 +274,54 @@ class Writer:
         w, h = cv.WILD6D_IMAGE_SIZE
         self.renderer.resize(w, h)
         base = self.root / "Wild6D"
-        for ci, cat in ((ci, cv.WILD6D_CATEGORIES[ci]),):
-            pool = [m for m in self.pools["real_test"] if m.category == cat]
-            lines = []
-            for vi in range(n_videos):
-                rng = np.random.default_rng([self.seed, _SPLIT_SEEDS["wild6d"], ci, vi])
-                seq, obj = f"{vi + 1:04d}", "1"
-                model = pool[vi % len(pool)]
-                bg = self._background(rng)
-                placed = scene.place_on_table([model], [model.diagonal], bg, rng, cluster=0.05)
-                lights, ambient = appearance.sample_lights(rng)
-                f = rng.uniform(560.0, 620.0)
-                K = np.array([[f, 0, w / 2 + rng.normal(0, 2)], [0, f, h / 2 + rng.normal(0, 2)], [0, 0, 1.0]])
-                vdir = base / "test_set" / cat / seq / obj
-                (vdir / "images").mkdir(parents=True, exist_ok=True)
-                (vdir / "metadata").write_text(json.dumps({"K": [float(x) for x in K.T.ravel()], "w": w, "h": h,
-                                                           "fps": 30}))
-                mirror = (ci + vi) % 2 == 1
-                az0, sweep = rng.uniform(0, 2 * np.pi), rng.uniform(np.pi / 2, np.pi)
-                dist, el0 = rng.uniform(0.35, 0.7), rng.uniform(20, 55)
-                anns = []
-                target = placed[0].pos.copy()
-                for fi in range(n_frames):
-                    a = fi / max(n_frames - 1, 1)
-                    R_cw, c = scene.camera_at(target, dist * (1 + 0.1 * np.sin(3 * a)),
-                                              np.radians(el0 + 10 * np.sin(2 * np.pi * a)), az0 + sweep * a,
-                                              np.radians(rng.normal(0, 3)))
-                    fd = scene.render_frame(self.renderer, placed, bg, lights, ambient, R_cw, c, K, rng)
-                    n = f"{fi:04d}"
-                    img = vdir / "images"
-                    Image.fromarray(fd.rgb).save(img / f"{n}.jpg", format="JPEG", quality=90)
-                    msk = np.where(fd.inst != cv.MASK_BACKGROUND, 255, 0).astype(np.uint8)
-                    write_png(img / f"{n}-mask.png", np.repeat(msk[..., None], 3, axis=2))
-                    write_png(img / f"{n}-depth.png", _depth_noise(fd.depth, rng))
-                    lines.append(f"test_set/{cat}/{seq}/{obj}/rgbd/{n}.jpg")
-                    p = placed[0]
-                    s, R, t = scene.object_pose(p, R_cw, c)
-                    R_st = R.copy()
-                    if mirror:
-                        R_st[:, 2] *= -1
-                    anns.append({"name": model.name, "class_id": model.class_id, "rotation": R_st,
-                                 "translation": np.asarray(t, dtype=np.float64),
-                                 "size": s * cv.nocs_extents(model.mesh.vertices)})
-                    self._tick()
-                pdir = base / "pkl_annotations" / cat
-                pdir.mkdir(parents=True, exist_ok=True)
-                write_pkl(pdir / f"{cat}-{seq}-{obj}.pkl", {"annotations": anns})
-            (base / "test_set").mkdir(parents=True, exist_ok=True)
-            (base / "test_set" / f"test_list_{cat}.txt").write_text("".join(x + "\n" for x in lines))
+        cat = cv.WILD6D_CATEGORIES[ci]
+        pool = [m for m in self.pools["real_test"] if m.category == cat]
+        lines = []
+        for vi in range(n_videos):
+            rng = np.random.default_rng([self.seed, _SPLIT_SEEDS["wild6d"], ci, vi])
+            seq, obj = f"{vi + 1:04d}", "1"
+            model = pool[vi % len(pool)]
+            bg = self._background(rng)
+            placed = scene.place_on_table([model], [model.diagonal], bg, rng, cluster=0.05)
+            lights, ambient = appearance.sample_lights(rng)
+            f = rng.uniform(560.0, 620.0)
+            K = np.array([[f, 0, w / 2 + rng.normal(0, 2)], [0, f, h / 2 + rng.normal(0, 2)], [0, 0, 1.0]])
+            vdir = base / "test_set" / cat / seq / obj
+            (vdir / "images").mkdir(parents=True, exist_ok=True)
+            (vdir / "metadata").write_text(json.dumps({"K": [float(x) for x in K.T.ravel()], "w": w, "h": h,
+                                                       "fps": 30}))
+            mirror = (ci + vi) % 2 == 1
+            az0, sweep = rng.uniform(0, 2 * np.pi), rng.uniform(np.pi / 2, np.pi)
+            dist, el0 = rng.uniform(0.35, 0.7), rng.uniform(20, 55)
+            anns = []
+            target = placed[0].pos.copy()
+            for fi in range(n_frames):
+                a = fi / max(n_frames - 1, 1)
+                R_cw, c = scene.camera_at(target, dist * (1 + 0.1 * np.sin(3 * a)),
+                                          np.radians(el0 + 10 * np.sin(2 * np.pi * a)), az0 + sweep * a,
+                                          np.radians(rng.normal(0, 3)))
+                fd = scene.render_frame(self.renderer, placed, bg, lights, ambient, R_cw, c, K, rng)
+                n = f"{fi:04d}"
+                img = vdir / "images"
+                Image.fromarray(fd.rgb).save(img / f"{n}.jpg", format="JPEG", quality=90)
+                msk = np.where(fd.inst != cv.MASK_BACKGROUND, 255, 0).astype(np.uint8)
+                write_png(img / f"{n}-mask.png", np.repeat(msk[..., None], 3, axis=2))
+                write_png(img / f"{n}-depth.png", _depth_noise(fd.depth, rng))
+                lines.append(f"test_set/{cat}/{seq}/{obj}/rgbd/{n}.jpg")
+                p = placed[0]
+                s, R, t = scene.object_pose(p, R_cw, c)
+                R_st = R.copy()
+                if mirror:
+                    R_st[:, 2] *= -1
+                anns.append({"name": model.name, "class_id": model.class_id, "rotation": R_st,
+                             "translation": np.asarray(t, dtype=np.float64),
+                             "size": s * cv.nocs_extents(model.mesh.vertices)})
+                self._tick()
+            pdir = base / "pkl_annotations" / cat
+            pdir.mkdir(parents=True, exist_ok=True)
+            write_pkl(pdir / f"{cat}-{seq}-{obj}.pkl", {"annotations": anns})
+        (base / "test_set").mkdir(parents=True, exist_ok=True)
+        (base / "test_set" / f"test_list_{cat}.txt").write_text("".join(x + "\n" for x in lines))
         return n_videos * n_frames
 
     def close(self) -> None:
