@@ -16,7 +16,7 @@ Tree under the output root (only what the requested layouts need):
   ``inst_id cls_id synset model_id``); ``gts/val/results_val_%05d_%04d.pkl``.
 * ``Wild6D/test_set/test_list_<cat>.txt`` (lines ``test_set/<cat>/<seq>/<obj>/rgbd/<n>.jpg``),
   ``Wild6D/test_set/<cat>/<seq>/<obj>/images/<n>.jpg|<n>-mask.png|<n>-depth.png``, per-video ``metadata``
-  JSON (``K`` 9 floats column-major, ``w`` 480, ``h`` 640), ``Wild6D/pkl_annotations/<cat>/<cat>-<seq>-<obj>.pkl``
+  JSON (``K`` 9 floats column-major, ``w`` 480, ``h`` 640), depth exact uint16 mm, ``Wild6D/pkl_annotations/<cat>/<cat>-<seq>-<obj>.pkl``
   = {'annotations': [per frame n: {name, class_id, rotation, translation, size (metric extents)}]}. One object
   per video (a real_test model; ``name`` is its model name). Videos whose (category index in
   conventions.WILD6D_CATEGORIES + video index) is odd store the rotation with its third column negated (det = -1, the real data's quirk); readers recover R by negating
@@ -306,7 +306,7 @@ class Writer:
                 Image.fromarray(fd.rgb).save(img / f"{n}.jpg", format="JPEG", quality=90)
                 msk = np.where(fd.inst != cv.MASK_BACKGROUND, 255, 0).astype(np.uint8)
                 write_png(img / f"{n}-mask.png", np.repeat(msk[..., None], 3, axis=2))
-                write_png(img / f"{n}-depth.png", _depth_noise(fd.depth, rng))
+                write_png(img / f"{n}-depth.png", np.clip(np.rint(fd.depth * 1000), 0, 65535).astype(np.uint16))
                 lines.append(f"test_set/{cat}/{seq}/{obj}/rgbd/{n}.jpg")
                 p = placed[0]
                 s, R, t = scene.object_pose(p, R_cw, c)
