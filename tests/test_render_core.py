@@ -99,3 +99,13 @@ def test_rgb_is_lit_and_shaded(renderer):
     assert (img[~mask] == [10, 20, 30]).all(axis=-1).mean() > 0.99
     lum = img[mask].mean(-1)
     assert lum.std() > 5  # faces at different angles to the light are shaded differently
+
+
+def test_ids_depth_one_pass_equals_per_object_composite(renderer):
+    R = np.eye(3)
+    objs = [Posed("box", 0.2, R, np.array([0.0, 0.0, 0.5])), Posed("capsule", 0.3, R, np.array([0.15, 0.0, 0.8]))]
+    depth, ids = renderer.ids_depth(objs, K_HALF)
+    ref = renderer.render_scene(objs, K_HALF)
+    assert (ids != ref.ids).sum() <= 0.002 * ids.size
+    same = (ids == ref.ids) & (ids >= 0)
+    assert np.abs(depth[same] - ref.depth[same]).max() < 1e-4

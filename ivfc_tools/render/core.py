@@ -105,6 +105,23 @@ class Renderer:
         d = self._r.render(self.scene, flags=self.pr.RenderFlags.DEPTH_ONLY)
         return np.ascontiguousarray(d, dtype=np.float32)
 
+    def ids_depth(self, objects: list[Posed], K: np.ndarray, znear: float = 0.01, zfar: float = 10.0):
+        """One single-sampled segmentation pass over all objects together.
+
+        Returns depth (h, w) float32 m of the nearest surface (0 = none) and ids (h, w) int32: index into
+        ``objects`` of the visible one, -1 = nothing. Faster than :meth:`render_scene` (one pass, no amodal
+        depth, no coordinates); up to 254 objects.
+        """
+        if len(objects) > 254:
+            raise ValueError(f"ids_depth takes at most 254 objects, got {len(objects)}")
+        self._setup(objects, K, znear, zfar)
+        set_msaa(self._r, 0)
+        seg = {self._nodes[o.key]: (i + 1, 0, 0) for i, o in enumerate(objects)}
+        col, depth = self._r.render(self.scene, flags=self.pr.RenderFlags.SEG, seg_node_map=seg)
+        ids = col[..., 0].astype(np.int32) - 1
+        ids[depth <= 0] = -1
+        return np.ascontiguousarray(depth, dtype=np.float32), ids
+
     def render_scene(self, objects: list[Posed], K: np.ndarray, amodal: bool = False,
                      znear: float = 0.01, zfar: float = 10.0) -> SceneRender:
         """Depth, visible-object ids and exact NOCS coordinates of a scene of posed objects.
@@ -129,8 +146,17 @@ class Renderer:
                 coords[sel] = cv.to_nocs(X[sel], o.s, o.R, o.t)
         return SceneRender(depth=depth, ids=ids, coords=coords, amodal=per if amodal else None)
 
-    def object_coords(self, obj: Posed, K: np.ndarray, znear: float = 0.01, zfar: float = 10.0):
-        """Amodal (depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool) of one object."""
+    def object_coords(self, obj: Posed, K: np.ndarray, znear: float | None = None, zfar: float | None = None):
+        """Amodal (depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool) of one object.
+
+        By default the clip planes hug the object (a NOCS model lies within 0.5 of its origin, so within
+        0.5 s of t), which keeps the 24-bit depth buffer's error far below 1e-5 m.
+        """
+        tz = float(np.asarray(obj.t).reshape(3)[2])
+        if znear is None:
+            znear = max(1e-3, tz - 0.6 * obj.s)
+        if zfar is None:
+            zfar = tz + 0.6 * obj.s
         d = self.depth([obj], K, znear, zfar)
         mask = d > 0
         coords = np.zeros((self.height, self.width, 3), dtype=np.float32)

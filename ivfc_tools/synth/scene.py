@@ -371,25 +371,12 @@ def _rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
     return _RAYS[key]
 
 
-_BG_ID = 255
-
-
 def _ids_depth(renderer: Renderer, posed: list[Posed], bg_posed: Posed, K: np.ndarray):
-    """One single-sampled segmentation pass: nearest-surface depth (h, w) float32 m (0 = none) and ids
-    (h, w) int32: index into ``posed``, -2 = room/table, -1 = nothing.
-
-    Uses pyrender's SEG flag on the core Renderer's scene (the core has no ids-in-one-pass call)."""
-    from ..render.gl import set_msaa
-
-    renderer._setup(posed + [bg_posed], K, 0.01, 10.0)
-    set_msaa(renderer._r, 0)
-    seg = {renderer._nodes[o.key]: (i + 1, 0, 0) for i, o in enumerate(posed)}
-    seg[renderer._nodes[bg_posed.key]] = (_BG_ID, 0, 0)
-    col, depth = renderer._r.render(renderer.scene, flags=renderer.pr.RenderFlags.SEG, seg_node_map=seg)
-    code = col[..., 0].astype(np.int32)
-    ids = np.where(code == _BG_ID, -2, code - 1)
-    ids[depth <= 0] = -1
-    return np.ascontiguousarray(depth, dtype=np.float32), ids
+    """Nearest-surface depth (h, w) float32 m (0 = none) and ids (h, w) int32: index into ``posed``,
+    -2 = room/table, -1 = nothing (one single-sampled segmentation pass)."""
+    depth, ids = renderer.ids_depth(posed + [bg_posed], K)
+    ids[ids == len(posed)] = -2
+    return depth, ids
 
 
 def render_frame(renderer: Renderer, placed: list[Placed], bg: Background, lights_world: list, ambient: float,
