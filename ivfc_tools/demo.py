@@ -1,0 +1,123 @@
+"""``ivfc demo``: the whole pipeline on synthetic data, as the README's commands, in one process.
+
+synth (REAL275 + CAMERA25 layouts) -> build-prior (on the synthetic CAMERA train meshes) -> render REAL275 train,
+CAMERA25 train and REAL275 test -> train (cpu-small) -> eval (trained and untrained rows).
+
+Each step is exactly an ``ivfc`` command line (printed as it runs) and marks itself done in ``OUT/.done/``; a
+re-run skips finished steps and resumes an interrupted render or training, so Ctrl-C loses nothing.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+DEMO_MAP_SIZE = 64
+"""The demo renders 64x64 maps and 128x128 RGB crops: the cpu-small network reads 64x64 maps anyway, and the
+smaller crops keep rendering and data loading short on 2 CPUs (the render defaults are 128 / 256)."""
+DEMO_RGB_SIZE = 128
+
+
+@dataclass
+class Step:
+    name: str
+    args: list[str]
+    output: Path
+    resume_flag: str | None = None  # flag that continues an interrupted run of this step
+
+    def done_marker(self, out: Path) -> Path:
+        return out / ".done" / self.name
+
+
+def plan(out: Path, scale: str, seed: int, iters: int | None, prior_epochs: int) -> list[Step]:
+    """The demo's ivfc command lines, in pipeline order."""
+    data, priors, shards, run, ev = out / "data", out / "priors", out / "shards", out / "run", out / "eval"
+    steps = [
+        Step("synth", ["synth", "--out", str(data), "--scale", scale, "--seed", str(seed),
+                       "--layouts", "real275,camera25"], data),
+        Step("build-prior", ["build-prior", "--meshes", str(data / "obj_models"), "--layout", "nocs-camera",
+                             "--method", "chamfer-mean", "--epochs", str(prior_epochs), "--seed", str(seed),
+                             "--out", str(priors)], priors),
+    ]
+    for dataset, split in (("real275", "train"), ("camera25", "train"), ("real275", "test")):
+        steps.append(Step(f"render-{dataset}-{split}",
+                          ["render", "--dataset", dataset, "--root", str(data), "--split", split, "--priors",
+                           str(priors), "--out", str(shards / f"{dataset}-{split}"), "--workers", "2",
+                           "--map-size", str(DEMO_MAP_SIZE), "--rgb-size", str(DEMO_RGB_SIZE)],
+                          shards / f"{dataset}-{split}", resume_flag="--resume"))
+    train = ["train", "--shards", f"{shards / 'real275-train'},{shards / 'camera25-train'}", "--out", str(run),
+             "--preset", "cpu-small", "--seed", str(seed)]
+    if iters:
+        train += ["--iters", str(iters)]
+    if scale == "tiny":  # a handful of instances: batches must fit
+        train += ["--batch-size", "4"]
+    steps.append(Step("train", train, run, resume_flag="--resume"))
+    steps.append(Step("eval", ["eval", "--checkpoint", str(run), "--shards", str(shards / "real275-test"),
+                               "--out", str(ev), "--with-untrained"], ev))
+    return steps
+
+
+def run_steps(out: Path, steps: list[Step], echo=click.echo) -> dict[str, float]:
+    """Run the steps not yet marked done; returns seconds per step run."""
+    from .cli import main
+
+    times: dict[str, float] = {}
+    for st in steps:
+        marker = st.done_marker(out)
+        if marker.exists():
+            echo(f"[demo] {st.name}: done already ({st.output})")
+            continue
+        args = list(st.args)
+        if st.output.exists():
+            if st.resume_flag:
+                args.append(st.resume_flag)
+            elif st.name != "synth":  # synth renames its output into place only when complete
+                shutil.rmtree(st.output)
+        echo(f"[demo] $ ivfc {' '.join(args)}")
+        t0 = time.time()
+        try:
+            main.main(args, prog_name="ivfc", standalone_mode=False)
+        except click.ClickException as e:
+            raise click.ClickException(f"demo step {st.name}: {e.format_message()}") from None
+        times[st.name] = time.time() - t0
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps({"seconds": times[st.name], "args": args}) + "\n")
+        echo(f"[demo] {st.name}: {times[st.name]:.1f} s")
+    return times
+
+
+@click.command("demo")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("ivfc-demo"), show_default=True,
+              help="Folder for everything the demo makes (data, priors, shards, run, eval).")
+@click.option("--scale", type=click.Choice(["tiny", "small", "full"]), default="small", show_default=True,
+              help="Size of the synthetic dataset (tiny: a smoke run in about a minute).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--iters", type=click.IntRange(1), default=None, help="Training iterations (default: the preset's).")
+@click.option("--prior-epochs", type=click.IntRange(1), default=200, show_default=True,
+              help="chamfer-mean optimization steps of build-prior.")
+@click.option("--fresh", is_flag=True, help="Delete --out first and start over.")
+def demo(out: Path, scale: str, seed: int, iters: int | None, prior_epochs: int, fresh: bool) -> None:
+    """Run the whole pipeline on synthetic data: synth -> build-prior -> render -> train -> eval.
+
+    Re-running continues where an interrupted demo stopped."""
+    out = out.absolute()
+    if fresh and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    steps = plan(out, scale, seed, iters, prior_epochs)
+    times = run_steps(out, steps)
+    total = time.time() - t0
+    ev = out / "eval"
+    click.echo("")
+    click.echo((ev / "metrics.md").read_text())
+    (out / "demo.json").write_text(json.dumps({"seconds_total": total, "seconds_per_step": times,
+                                               "scale": scale, "seed": seed}, indent=1) + "\n")
+    click.echo(f"[demo] finished in {total / 60:.1f} min ({', '.join(f'{k} {v:.0f} s' for k, v in times.items())})")
+    click.echo(f"[demo] data {out / 'data'} | priors {out / 'priors'} | shards {out / 'shards'} | "
+               f"model {out / 'run'} | metrics {ev / 'metrics.md'}, {ev / 'curves.png'}")
+    click.echo(f"[demo] look inside: ivfc preview {out / 'shards' / 'real275-test'} --out sheet.png")
