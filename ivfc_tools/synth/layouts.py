@@ -141,12 +141,21 @@ def make_models(seed: int, sc: Scale, layouts) -> dict[str, list[scene.Model]]:
 
 
 # ------------------------------------------------------------------------------------------ frames
-def _scene_objects(pool: list[scene.Model], rng: np.random.Generator, bg, fixed_size: bool, n_max: int = 6):
+def _scene_objects(pool: list[scene.Model], rng: np.random.Generator, bg, fixed_size: bool, n_max: int = 6,
+                   all_categories: bool = False):
     """1..n_max distinct models of the pool placed on the table; REAL models keep their metric size, CAMERA
-    models get a size jitter of +-15 %."""
-    n = int(rng.integers(1, n_max + 1))
-    idx = rng.choice(len(pool), size=min(n, len(pool)), replace=False)
-    models = [pool[int(i)] for i in idx]
+    models get a size jitter of +-15 %. ``all_categories``: one model of every category of the pool (as in a
+    REAL275 test scene), so every split with a scene covers every category."""
+    if all_categories:
+        cats = sorted({m.category for m in pool}, key=cv.CATEGORIES.index)
+        models = []
+        for c in cats:
+            of_c = [m for m in pool if m.category == c]
+            models.append(of_c[int(rng.integers(len(of_c)))])
+    else:
+        n = int(rng.integers(1, n_max + 1))
+        idx = rng.choice(len(pool), size=min(n, len(pool)), replace=False)
+        models = [pool[int(i)] for i in idx]
     scales = [m.diagonal * (1.0 if fixed_size else rng.uniform(0.85, 1.15)) for m in models]
     return scene.place_on_table(models, scales, bg, rng)
 
@@ -236,7 +245,7 @@ class Writer:
         self.renderer.resize(*cv.NOCS_IMAGE_SIZE)
         rng = np.random.default_rng([self.seed, sid, si])
         bg = self._background(rng)
-        placed = _scene_objects(self.pools[pool_name], rng, bg, fixed_size=real)
+        placed = _scene_objects(self.pools[pool_name], rng, bg, fixed_size=real, all_categories=real and test)
         lights, ambient = appearance.sample_lights(rng)
         if real:
             sdir = self.root / "Real" / split / f"scene_{si + 1}"
