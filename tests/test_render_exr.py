@@ -104,3 +104,21 @@ def test_png_rgb_encoder_round_trips_through_pillow():
         back = np.asarray(Image.open(io.BytesIO(encode_png_rgb(img))))
         assert back.dtype == np.uint8 and back.shape == shape
         np.testing.assert_array_equal(back, img)
+
+
+def test_writer_without_libdeflate_is_read_the_same(monkeypatch):
+    """The zlib fallback writes other compressed bytes but the same pixels; odd sizes give a short last block."""
+    from ivfc_tools.render import deflate
+
+    ch = _channels(h=37, w=29, seed=3)
+    with_lib = write_exr(None, ch, META)
+    monkeypatch.setattr(deflate, "_LIB", None)
+    without = write_exr(None, ch, META)
+    for data in (with_lib, without):
+        out, meta = read_exr(data)
+        assert meta == META
+        for k, v in ch.items():
+            np.testing.assert_array_equal(out[k], np.asarray(v, dtype=np.float32))
+    zeros = {k: np.zeros((16, 8)) for k in ch}  # all-zero blocks compress; incompressible ones are stored raw
+    out, _ = read_exr(write_exr(None, zeros, {}))
+    assert all(np.all(v == 0) for v in out.values())

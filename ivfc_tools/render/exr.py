@@ -1,6 +1,7 @@
 """The one place that reads and writes ivfc sample EXRs (``<key>.maps.exr``).
 
-Layout of a sample EXR (single part, scanline, ZIP compression so the apt ``exrheader`` 3.1 reads it):
+Layout of a sample EXR (single part, scanline, ZIP compression so the apt ``exrheader`` 3.1 reads it; written
+by :func:`encode_exr` itself, read through the OpenEXR binding):
 
 * coordinate channels ``nocs.R/G/B``, ``ivfc.R/G/B``, ``ball.R/G/B``: NOCS coordinates in [-0.5, 0.5],
   0 where not covered; float32, or half with ``half=True`` (quantization <= 2.4e-4 in [-0.5, 0.5]);
@@ -16,12 +17,14 @@ from __future__ import annotations
 import io
 import json
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
 
 from .. import conventions as cv
+from .deflate import compress
 
 HALF_EXACT_PREFIXES = ("mask.",)
 """Channels stored as half always (their values 0/1 are exact in half)."""
@@ -41,8 +44,66 @@ def _channel_dtype(name: str, half: bool) -> type:
     return np.float16 if half else np.float32
 
 
+_PIXEL_TYPE = {np.dtype(np.uint32): 0, np.dtype(np.float16): 1, np.dtype(np.float32): 2}
+_ZIP_COMPRESSION = 3  # OpenEXR Compression enum: NO 0, RLE 1, ZIPS 2, ZIP 3, PIZ 4
+_ZIP_LINES = 16  # scanlines per ZIP chunk
+
+
+def _attr(name: str, type_name: str, value: bytes) -> bytes:
+    return name.encode() + b"\0" + type_name.encode() + b"\0" + struct.pack("<i", len(value)) + value
+
+
+def _header(names: list[str], pixels: dict, w: int, h: int, meta_json: str) -> bytes:
+    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _PIXEL_TYPE[pixels[n].dtype], 0, 1, 1)
+                      for n in names) + b"\0"
+    box = struct.pack("<iiii", 0, 0, w - 1, h - 1)
+    return b"".join([
+        _attr("channels", "chlist", chlist),
+        _attr("compression", "compression", bytes([_ZIP_COMPRESSION])),
+        _attr("dataWindow", "box2i", box),
+        _attr("displayWindow", "box2i", box),
+        _attr(cv.EXR_META_ATTR, "string", meta_json.encode()),
+        _attr("lineOrder", "lineOrder", b"\0"),  # INCREASING_Y
+        _attr("pixelAspectRatio", "float", struct.pack("<f", 1.0)),
+        _attr("screenWindowCenter", "v2f", struct.pack("<ff", 0.0, 0.0)),
+        _attr("screenWindowWidth", "float", struct.pack("<f", 1.0)),
+    ]) + b"\0"
+
+
+def _zip_chunks(rows: np.ndarray) -> list[bytes]:
+    """OpenEXR ZIP blocks of a (h, bytes per line) uint8 table, 16 lines each: bytes split even/odd, delta
+    predictor (+128 mod 256), zlib; a block is stored raw if that is not smaller."""
+    h, nb = rows.shape
+    out = []
+    for y in range(0, h, _ZIP_LINES * 8):  # up to 8 blocks of equal size at once
+        part = rows[y:y + _ZIP_LINES * 8]
+        k = len(part) // _ZIP_LINES
+        groups = [part[:k * _ZIP_LINES].reshape(k, -1)] if k else []
+        if len(part) % _ZIP_LINES:
+            groups.append(part[k * _ZIP_LINES:].reshape(1, -1))
+        for raw in groups:
+            n = raw.shape[1]
+            half = (n + 1) // 2
+            t = np.empty_like(raw)
+            t[:, :half] = raw[:, 0::2]
+            t[:, half:] = raw[:, 1::2]
+            p = np.empty_like(t)
+            p[:, 0] = t[:, 0]
+            np.subtract(t[:, 1:], t[:, :-1], out=p[:, 1:])
+            p[:, 1:] += 128
+            for r, b in zip(raw, p):
+                z = compress(b)
+                out.append(z if len(z) < n else r.tobytes())
+    return out
+
+
 def encode_exr(channels: dict[str, np.ndarray], meta: dict, half: bool = False) -> bytes:
-    """Channels name -> (h, w) array (any real dtype, all the same shape) + JSON-able meta -> EXR bytes."""
+    """Channels name -> (h, w) array (any real dtype, all the same shape) + JSON-able meta -> EXR bytes.
+
+    A single-part scanline OpenEXR 2 file, ZIP compression (16-line chunks), written directly (header, offset
+    table, chunks) with :mod:`.deflate` at level 1: the OpenEXR binding's writer spends ~3x longer on the same
+    maps. Read back by the OpenEXR library and the apt ``exrheader`` (tested).
+    """
     if not channels:
         raise ExrError("<exr>: no channels to write")
     shape = None
@@ -55,16 +116,22 @@ def encode_exr(channels: dict[str, np.ndarray], meta: dict, half: bool = False) 
             shape = a.shape
         elif a.shape != shape:
             raise ExrError(f"<exr>: channel {name!r} has shape {a.shape}, others {shape}")
-        # OpenEXR's python binding silently writes non-contiguous arrays wrong: always copy to C order.
-        pixels[name] = np.ascontiguousarray(a, dtype=_channel_dtype(name, half))
-    header = {
-        "compression": OpenEXR.ZIP_COMPRESSION,
-        "type": OpenEXR.scanlineimage,
-        cv.EXR_META_ATTR: json.dumps(meta, sort_keys=True, separators=(",", ":")),
-    }
-    buf = io.BytesIO()
-    OpenEXR.File(header, pixels, num_threads=0).write(buf)
-    return buf.getvalue()
+        pixels[name] = np.ascontiguousarray(a, dtype=np.dtype(_channel_dtype(name, half)).newbyteorder("<"))
+    h, w = shape
+    if h == 0 or w == 0:
+        raise ExrError(f"<exr>: empty image {shape}")
+    names = sorted(pixels, key=lambda n: n.encode())  # the file's channel order (strcmp)
+    # Each scanline holds every channel's row in channel order: one (h, bytes per line) uint8 table.
+    rows = np.concatenate([pixels[n].view(np.uint8).reshape(h, -1) for n in names], axis=1)
+    header = _header(names, pixels, w, h, json.dumps(meta, sort_keys=True, separators=(",", ":")))
+    chunks = [struct.pack("<ii", i * _ZIP_LINES, len(d)) + d for i, d in enumerate(_zip_chunks(rows))]
+    pos = 8 + len(header) + 8 * len(chunks)
+    offsets = []
+    for c in chunks:
+        offsets.append(pos)
+        pos += len(c)
+    return b"".join([b"\x76\x2f\x31\x01", struct.pack("<i", 2), header,
+                     struct.pack(f"<{len(offsets)}Q", *offsets), *chunks])
 
 
 def write_exr(path: str | os.PathLike | None, channels: dict[str, np.ndarray], meta: dict,

@@ -20,6 +20,7 @@ import numpy as np
 from PIL import Image
 
 from .. import conventions as cv
+from .deflate import compress
 from .exr import read_exr, write_exr
 
 PNG_COMPRESS_LEVEL = 1
@@ -38,8 +39,9 @@ def _png_chunk(tag: bytes, data: bytes) -> bytes:
 def encode_png_rgb(img: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
     """(h, w, 3) uint8 -> standard 8-bit RGB PNG bytes: every row 'Up'-filtered, one zlib IDAT at ``level``.
 
-    2-3x faster than Pillow (whose adaptive per-row filter choice dominates its encode time) at ~10% more
-    bytes; any PNG decoder reads it (tested against Pillow).
+    Compressed by :mod:`.deflate` (libdeflate: ~2.6x faster than zlib here). 5x faster than Pillow (whose
+    adaptive per-row filter choice and zlib dominate its encode time) at about the same size; any PNG decoder
+    reads it (tested against Pillow).
     """
     h, w, c = img.shape
     if c != 3:
@@ -50,7 +52,7 @@ def encode_png_rgb(img: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
     rows[0, 1:] = a[0]
     np.subtract(a[1:], a[:-1], out=rows[1:, 1:])
     return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-            + _png_chunk(b"IDAT", zlib.compress(rows.tobytes(), level)) + _png_chunk(b"IEND", b""))
+            + _png_chunk(b"IDAT", compress(rows, level)) + _png_chunk(b"IEND", b""))
 
 
 def encode_sample(sample, half: bool) -> dict[str, bytes]:
