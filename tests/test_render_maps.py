@@ -167,6 +167,28 @@ def test_resampling_conventions():
         crop_box((3, 3, 3, 9), 2.0)
 
 
+def test_bilinear_crop_both_pillow_paths_match_the_reference():
+    """Up-sampling crops inside the image take Pillow's resize, the rest its affine transform: both within 1."""
+    from PIL import Image
+
+    rng = np.random.default_rng(7)
+    rgb = rng.integers(0, 256, (90, 120, 3)).astype(np.uint8)
+    paths = set()
+    for _ in range(60):
+        x1, y1 = rng.uniform(-20, 110), rng.uniform(-20, 80)
+        w = rng.uniform(3, 60)
+        box = crop_box((x1, y1, x1 + w, y1 + rng.uniform(0.5, 1.0) * w), float(rng.uniform(1.0, 2.5)))
+        n = int(rng.integers(16, 80))
+        inside = box.x0 >= 0.5 and box.y0 >= 0.5 and box.x0 + box.side <= 119.5 and box.y0 + box.side <= 89.5
+        paths.add(inside and box.scale(n) >= 1.0)
+        ref = crop_bilinear_reference(rgb, box, n).astype(int)
+        xs, ys = box.source_coords(n)  # compare where all four neighbours are in the image (Pillow's affine
+        ok = ((ys >= 0.5) & (ys <= 89.5))[:, None] & ((xs >= 0.5) & (xs <= 119.5))[None, :]  # fills the rest)
+        for src in (rgb, Image.fromarray(rgb)):
+            assert np.abs(crop_bilinear(src, box, n).astype(int) - ref)[ok].max(initial=0) <= 1
+    assert paths == {True, False}
+
+
 def test_raycast_bounding_sphere_culling_is_exact(scenes):
     """Casting only rays that meet the mesh's bounding sphere gives the same hits as casting every ray."""
     be = make_backend("raycast", 64, 64)

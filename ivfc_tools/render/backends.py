@@ -1,8 +1,9 @@
 """Interchangeable map backends behind one factory: ``make_backend('egl'|'osmesa'|'raycast', w, h)``.
 
 Every backend has ``add_mesh(key, trimesh)``, ``has(key)``, ``resize(w, h)``, ``close()`` and
-``object_coords(key, s, R, t, K) -> (depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool)``:
-the amodal surface of one cached mesh at pose X = s R p + t through the (3, 3) camera K, pixel centres at +0.5.
+``object_coords(key, s, R, t, K, rays=None) -> (depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool)``:
+the amodal surface of one cached mesh at pose X = s R p + t through the (3, 3) camera K, pixel centres at +0.5
+(``rays``: an optional rays.PosedRays of the same K, size and pose, which the raycast backend reuses).
 """
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ class GLBackend:
     def resize(self, width: int, height: int) -> None:
         self.r.resize(width, height)
 
-    def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray):
+    def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray, rays=None):
+        """See the module doc; ``rays`` (a rays.PosedRays) is accepted for interface parity and unused."""
         from .core import Posed
 
         return self.r.object_coords(Posed(key, float(s), np.asarray(R), np.asarray(t)), K)

@@ -72,17 +72,27 @@ def crop_nearest(img: np.ndarray, box: CropBox, size: int, fill=0) -> np.ndarray
     return out
 
 
-def crop_bilinear(rgb: np.ndarray, box: CropBox, size: int) -> np.ndarray:
-    """Bilinear resampling of an RGB uint8 image (H, W, 3) over the crop box -> (size, size, 3) uint8.
+def crop_bilinear(rgb, box: CropBox, size: int) -> np.ndarray:
+    """Bilinear resampling of an RGB uint8 image over the crop box -> (size, size, 3) uint8.
 
-    Samples at the crop pixel centres (pixel-centre convention on both grids); outside the image is black.
-    Uses Pillow's affine transform (C, pixel-centre aware); ``crop_bilinear_reference`` is the numpy
-    definition it is tested against.
+    rgb: (H, W, 3) uint8 array or an RGB PIL image (no copy). Samples at the crop pixel centres (pixel-centre
+    convention on both grids); outside the image is black. Uses Pillow (C, pixel-centre aware): its separable
+    ``resize`` when the crop upsamples (side <= size) and lies half a pixel inside the image (there its
+    support-1 triangle filter is exactly bilinear interpolation, 2.4x faster), else the general affine
+    transform. ``crop_bilinear_reference`` is the numpy definition both are tested against (|diff| <= 1).
     """
+    im = rgb if isinstance(rgb, Image.Image) else Image.fromarray(np.ascontiguousarray(rgb))
+    if im.mode != "RGB":
+        im = im.convert("RGB")
+    W, H = im.size
     sc = box.scale(size)
-    im = Image.fromarray(np.ascontiguousarray(rgb))
-    data = (1.0 / sc, 0.0, box.x0, 0.0, 1.0 / sc, box.y0)
-    out = im.transform((size, size), Image.Transform.AFFINE, data, resample=Image.Resampling.BILINEAR, fillcolor=0)
+    x1, y1 = box.x0 + box.side, box.y0 + box.side
+    if sc >= 1.0 and box.x0 >= 0.5 and box.y0 >= 0.5 and x1 <= W - 0.5 and y1 <= H - 0.5:
+        out = im.resize((size, size), Image.Resampling.BILINEAR, box=(box.x0, box.y0, x1, y1))
+    else:
+        data = (1.0 / sc, 0.0, box.x0, 0.0, 1.0 / sc, box.y0)
+        out = im.transform((size, size), Image.Transform.AFFINE, data, resample=Image.Resampling.BILINEAR,
+                           fillcolor=0)
     return np.asarray(out)
 
 

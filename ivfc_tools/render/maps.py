@@ -14,6 +14,7 @@ import numpy as np
 from .. import conventions as cv
 from .crop import CropBox, crop_bilinear, crop_box, crop_nearest
 from .datasets.base import Frame, Instance
+from .rays import PosedRays
 
 
 @dataclass(frozen=True)
@@ -43,25 +44,15 @@ class Sample:
 
 
 def ball_coords(radius: float, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int,
-                height: int | None = None, rays: np.ndarray | None = None):
+                height: int | None = None, rays: PosedRays | None = None):
     """Amodal (coords (h, w, 3) float32 NOCS, mask bool) of the sphere |p| = radius at pose (s, R, t); h = w if
-    height is None. ``rays`` (h, w, 3): cv.pixel_rays(K, w, h) if already computed.
+    height is None. ``rays``: the grid's PosedRays for this K and pose if already built.
 
     Ray X = λ d (d_z = 1); the hit solves |λ d - t|^2 = (r s)^2 (nearest root, λ > 0); p = R^T (λ d - t) / s.
     """
-    R = np.asarray(R, dtype=np.float64)
-    t = np.asarray(t, dtype=np.float64).reshape(3)
-    d = cv.pixel_rays(K, width, width if height is None else height) if rays is None else rays
-    a = np.einsum("...i,...i", d, d)
-    b = -2.0 * (d @ t)
-    c = float(t @ t) - (radius * s) ** 2
-    disc = b * b - 4.0 * a * c
-    mask = disc >= 0
-    lam = (-b - np.sqrt(np.where(mask, disc, 0.0))) / (2.0 * a)
-    mask &= lam > 0
-    coords = np.zeros(d.shape, dtype=np.float32)
-    coords[mask] = ((lam[mask][:, None] * d[mask] - t) @ R) / s
-    return coords, mask
+    if rays is None:
+        rays = PosedRays(K, width, width if height is None else height, s, R, t)
+    return rays.sphere_coords(radius)
 
 
 def _mat(a) -> list:
@@ -106,7 +97,7 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, vi
     """Render one instance.
 
     backend   : a backends.py backend sized (map_size, map_size) holding ``model_key`` and ``consensus_key``
-    color     : (H, W, 3) uint8 source frame; visible : (H, W) bool, the instance's dataset mask
+    color     : (H, W, 3) uint8 source frame or its RGB PIL image; visible : (H, W) bool, the instance's dataset mask
     model_key : cached instance model, or None (no model, e.g. Wild6D): zero NOCS channels, mask.nocs 0,
                 depth.Z 0, ``has_nocs: false``
     """
@@ -115,14 +106,15 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, vi
     Km = box.K(frame.K, n)
     s, R, t = float(inst.s), np.asarray(inst.R, np.float64), np.asarray(inst.t, np.float64).reshape(3)
     ch: dict[str, np.ndarray] = {}
+    rays = PosedRays(Km, n, n, s, R, t)  # shared by the three maps
     if model_key is not None:
-        depth, nocs, m_nocs = backend.object_coords(model_key, s, R, t, Km)
+        depth, nocs, m_nocs = backend.object_coords(model_key, s, R, t, Km, rays=rays)
     else:
         depth = np.zeros((n, n), np.float32)
         nocs = np.zeros((n, n, 3), np.float32)
         m_nocs = np.zeros((n, n), bool)
-    _, ivfc, m_ivfc = backend.object_coords(consensus_key, s, R, t, Km)
-    ball, m_ball = ball_coords(params.ball_radius, s, R, t, Km, n)
+    _, ivfc, m_ivfc = backend.object_coords(consensus_key, s, R, t, Km, rays=rays)
+    ball, m_ball = rays.sphere_coords(params.ball_radius)
     for name, arr in (("nocs", nocs), ("ivfc", ivfc), ("ball", ball)):
         for c, cname in enumerate(cv.COORD_CHANNELS[name]):
             ch[cname] = arr[..., c]

@@ -104,6 +104,51 @@ def priors_hash(priors: Path, categories) -> str:
         return "consensus-sha256:" + h.hexdigest()
 
 
+# --------------------------------------------------------------------------------------------- frames
+def _open_8bit(path) -> "Image.Image":
+    from PIL import Image
+
+    from .datasets.io import DatasetError
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "missing file")
+    try:
+        im = Image.open(path)
+        im.load()
+    except (OSError, SyntaxError, ValueError) as e:  # truncated / not an image / bad chunk
+        raise DatasetError(path, f"unreadable image ({e})") from None
+    return im
+
+
+def read_frame_images(frame: Frame):
+    """What rendering needs of a frame, decoded once: (colour as an RGB PIL image, mask ids (H, W) ints).
+
+    Same results and errors as datasets.io.read_color / read_mask (DatasetError naming the file), minus their
+    copies: the colour stays a PIL image for the crop resampler, the mask keeps only its R channel (the ids,
+    conventions.decode_mask; 'binary' masks give 1 / MASK_BACKGROUND). Depth is not read.
+    """
+    from .datasets.io import DatasetError
+
+    im = _open_8bit(frame.color_path)
+    if im.mode not in ("RGB", "RGBA", "RGBX", "L", "LA", "P"):
+        raise DatasetError(frame.color_path, f"colour image has mode {im.mode}, expected 8-bit RGB or grey")
+    color = im if im.mode == "RGB" else im.convert("RGB")
+    kind = getattr(frame, "mask_kind", "ids")
+    mk = _open_8bit(frame.mask_path)
+    if mk.mode == "P":
+        mk = mk.convert("RGB")
+    ids = np.asarray(mk.getchannel(0) if len(mk.getbands()) > 1 else mk)
+    if kind == "binary":
+        ids = np.where(ids > 127, 1, cv.MASK_BACKGROUND).astype(np.uint8)
+    elif kind != "ids":
+        raise ValueError(f"unknown mask kind {kind!r}")
+    if ids.shape != (color.height, color.width):
+        raise DatasetError(frame.mask_path, f"mask {ids.shape} and colour {(color.height, color.width)} differ "
+                           "in size")
+    return color, ids
+
+
 # --------------------------------------------------------------------------------------------- worker
 class _Clock:
     """Per-stage wall (perf_counter) and CPU (process_time, includes GL driver threads) seconds."""
@@ -179,16 +224,13 @@ class Worker:
     def process(self, frame: Frame, items: list[tuple[int, Instance]]):
         """Render the given (item id, instance) of one frame -> ([(item, key, members | None, reason | None)],
         timings {stage: seconds})."""
-        from .datasets.io import DatasetError, read_color, read_mask
+        from .datasets.io import DatasetError
 
         tm = _Clock()
         tm.start("read")
         out = []
         try:
-            color = read_color(frame.color_path)
-            ids = read_mask(frame.mask_path, getattr(frame, "mask_kind", "ids"))
-            if ids.shape != color.shape[:2]:
-                raise DatasetError(frame.mask_path, f"mask {ids.shape} and colour {color.shape[:2]} differ in size")
+            color, ids = read_frame_images(frame)
         except (DatasetError, OSError, ValueError) as e:
             tm.stop()
             skips = [(i, cv.sample_key(frame.frame, inst.index), None, f"corrupt frame: {e}") for i, inst in items]
@@ -281,6 +323,9 @@ def _versions() -> dict:
             out[p] = md.version(p)
         except md.PackageNotFoundError:
             pass
+    from .deflate import IMPLEMENTATION
+
+    out["deflate"] = IMPLEMENTATION  # the compressed bytes (shard sha256) depend on it
     return out
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import conventions as cv
+from .rays import PosedRays
 
 
 class RaycastBackend:
@@ -41,38 +41,30 @@ class RaycastBackend:
 
     def resize(self, width: int, height: int) -> None:
         self.width, self.height = int(width), int(height)
-        self._ray_cache = None
 
-    def _rays(self, K: np.ndarray) -> np.ndarray:
-        """(h*w, 3) float32 camera rays (z = 1) through pixel centres, reused while K is unchanged."""
-        K = np.asarray(K, dtype=np.float64)
-        c = getattr(self, "_ray_cache", None)
-        if c is None or c[0].shape != K.shape or not np.array_equal(c[0], K):
-            d = cv.pixel_rays(K, self.width, self.height).reshape(-1, 3).astype(np.float32)
-            self._ray_cache = c = (K.copy(), d)
-        return c[1]
+    def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+                      rays: PosedRays | None = None):
+        """Amodal depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool of mesh ``key``.
 
-    def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray):
-        """Amodal depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool of mesh ``key``."""
+        ``rays``: the instance's PosedRays for (K, s, R, t) at this size, if already built (maps.py shares one
+        between the maps of an instance).
+        """
         scene, tri, radius = self._scenes[key]
         h, w = self.height, self.width
-        d = self._rays(K)
-        R = np.asarray(R, dtype=np.float64)
-        t = np.asarray(t, dtype=np.float64).reshape(3)
+        if rays is None:
+            rays = PosedRays(K, w, h, s, R, t)
+        R, t, s = rays.R, rays.t, rays.s
         # Only rays that meet the mesh's bounding sphere (centre t, radius r s in the camera) can hit it: cast
         # those (about a third of a crop grid), exactly the same hits as casting all.
-        dt = d @ t.astype(np.float32)
-        near = (d * d).sum(1) * (float(t @ t) - (radius * s) ** 2) <= dt * dt
-        near &= dt > 0
-        idx = np.flatnonzero(near)
+        idx = np.flatnonzero(rays.meets_sphere(radius))
         coords = np.zeros((h * w, 3), dtype=np.float32)
         depth = np.zeros(h * w, dtype=np.float32)
         mask = np.zeros(h * w, dtype=bool)
         if len(idx):
-            rays = np.empty((len(idx), 6), dtype=np.float32)
-            rays[:, :3] = -(R.T @ t) / s
-            np.matmul(d[idx], (R / s).astype(np.float32), out=rays[:, 3:])  # row-wise R^T d / s
-            ans = scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
+            cast = np.empty((len(idx), 6), dtype=np.float32)
+            cast[:, :3] = -(R.T @ t) / s
+            cast[:, 3:] = rays.dirs(idx) @ (R / s)  # row-wise R^T d / s
+            ans = scene.cast_rays(self._o3d.core.Tensor.from_numpy(cast))
             hit = np.isfinite(ans["t_hit"].numpy())
             sel = idx[hit]
             mask[sel] = True
@@ -81,7 +73,7 @@ class RaycastBackend:
             T = tri[pid]
             p = (1.0 - uv[:, :1] - uv[:, 1:]) * T[:, 0] + uv[:, :1] * T[:, 1] + uv[:, 1:] * T[:, 2]
             coords[sel] = p
-            depth[sel] = (p @ R.T * s + t)[:, 2]
+            depth[sel] = s * (p @ R[2]) + t[2]
         return depth.reshape(h, w), coords.reshape(h, w, 3), mask.reshape(h, w)
 
     def close(self) -> None:
