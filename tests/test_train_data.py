@@ -30,17 +30,17 @@ def _unnormalize(rgb):
     return rgb * torch.tensor(D.IMAGENET_STD).view(3, 1, 1) + torch.tensor(D.IMAGENET_MEAN).view(3, 1, 1)
 
 
-def _map_pixels_project_to_their_source_pixels(s):
-    """Every covered 64x64 NOCS pixel's point, posed and projected with K, lands in the source pixel it samples."""
+def _map_pixels_project_to_their_source_pixels(s, min_pixels=100):
+    """Every covered NOCS map pixel's point, posed and projected with K, lands in the source pixel it samples."""
     c, L = s["crop_center"].numpy().astype(np.float64), float(s["crop_size"])
-    grid = D._crop_grid(c, L, D.MAP_SIZE)
+    grid = D._crop_grid(c, L, s["nocs"].shape[-1])
     m = s["mask_nocs"][0].numpy() > 0
     p = s["nocs"].numpy().transpose(1, 2, 0)[m].astype(np.float64)
     meta = s["meta"]
     uv = cv.project(cv.to_camera(p, meta["s"], np.array(meta["R"]), np.array(meta["t"])), np.array(meta["K"]))
     stored_px = (meta["crop"]["box_xyxy"][2] - meta["crop"]["box_xyxy"][0]) / meta["crop"]["map_size"]
     err = np.abs(uv - grid[m]).max()
-    assert m.sum() > 100
+    assert m.sum() > min_pixels
     assert err <= 0.5 * stored_px + 1e-3, (err, stored_px)   # nearest sampling: within half a stored pixel
 
 
@@ -187,3 +187,34 @@ def test_real_render_shards_geometry():
                 np.testing.assert_allclose(centre, [2 * cx / W - 1, 2 * cy / H - 1], atol=1e-5)
             R_back = allo_to_ego(s["R_allo"][None].double(), s["t"][None].double())[0]
             np.testing.assert_allclose(R_back.numpy(), s["meta"]["R"], atol=1e-5)
+
+
+def test_map_size_and_cache_give_the_same_samples(shards):
+    """map_size 24: maps, masks and coord2d at 24 x 24 on the same crop (pixels still project onto their source
+    pixels); cache=True (decoded once, shared by forked workers) yields exactly the cache=False samples."""
+    kw = dict(input_size=48, train=True, seed=4, map_size=24)
+    plain = D.ShardDataset(shards, **kw)
+    plain.set_epoch(1)
+    a = {s["key"]: s for s in plain}
+    cached = D.ShardDataset(shards, cache=True, **kw)
+    cached.fill_cache()
+    assert len(cached._decoded) == N
+    cached.set_epoch(1)
+    b = {s["key"]: s for s in DataLoader(cached, batch_size=None, num_workers=2)}
+    assert sorted(a) == sorted(b) and len(a) == N
+    for k, s in a.items():
+        assert s["nocs"].shape == (3, 24, 24) and s["mask_ivfc"].shape == (1, 24, 24)
+        assert s["coord2d"].shape == (2, 24, 24) and s["rgb"].shape == (3, 48, 48)
+        dx = float(s["coord2d"][0, 0, 1] - s["coord2d"][0, 0, 0]) * 640 / 2
+        assert dx == pytest.approx(float(s["crop_size"]) / 24, rel=1e-4)
+        for name in D.TENSOR_KEYS:
+            torch.testing.assert_close(s[name], b[k][name], rtol=0, atol=0)
+    for s in list(a.values())[:4]:
+        _map_pixels_project_to_their_source_pixels(s, min_pixels=10)
+    # a weaker DZI moves the crop less
+    weak = D.ShardDataset(shards, dzi=(0.0, 0.0), **kw)
+    weak.set_epoch(1)
+    for s in weak:
+        (cx, cy), w, h = D.bbox_center_size(s["meta"])
+        np.testing.assert_allclose(s["crop_center"].numpy(), [cx, cy], atol=1e-4)
+        assert float(s["crop_size"]) == pytest.approx(1.5 * max(w, h), rel=1e-6)

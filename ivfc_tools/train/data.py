@@ -12,8 +12,13 @@ From it we cut the network's square input crop (centre c, side L in source pixel
   when shift and scale are both large) read as zero (RGB black, maps and masks 0), since they were not stored.
 * eval: c = bbox centre, L = 1.5 max(w, h) (no augmentation).
 
-The RGB is resampled bilinearly to ``input_size`` and the maps/masks by nearest neighbour to 64 x 64, both in one
-``grid_sample`` through the exact affine map source px -> stored px (``K_rgb K^-1``, ``K_map K^-1``).
+The RGB is resampled bilinearly to ``input_size`` and the maps/masks by nearest neighbour to ``map_size`` x
+``map_size`` (the model config's; 64 as in the paper by default), each in one ``grid_sample`` through the exact affine
+map source px -> stored px (``K_rgb K^-1``, ``K_map K^-1``).
+
+Cache. ``ShardDataset(cache=True)`` decodes every sample once (in the process that first iterates it, normally the
+main process before DataLoader workers fork) and keeps the decoded arrays in memory (~0.2 MB per 64 px sample);
+later epochs skip tar reading and EXR/PNG decoding. Order, augmentation and outputs are identical to cache=False.
 
 Randomness. Every random draw of a sample (DZI, colour, model points) comes from a generator seeded by
 (seed, epoch, crc32(sample key)), so a sample's content does not depend on worker count, rank or order.
@@ -23,7 +28,7 @@ over the training shards (a class absent from them gets the cube's (1, 1, 1)/sqr
 the checkpoint so evaluation uses the training set's table.
 
 2D coordinates. ``coord2d`` = the full source image pixel grid normalized to [-1, 1] (x' = 2 x / W - 1 with
-continuous pixel coordinates, pixel centres at +0.5), sampled at the 64 x 64 crop pixel centres. W, H come from
+continuous pixel coordinates, pixel centres at +0.5), sampled at the map_size x map_size crop pixel centres. W, H come from
 the JSON ``image_size`` if present, else the dataset's frame size (640 x 480; Wild6D 480 x 640).
 """
 from __future__ import annotations
@@ -50,7 +55,7 @@ from .geometry import ego_to_allo
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-MAP_SIZE = 64
+MAP_SIZE = 64                     # default map side (the paper's); the model config's map_size overrides it
 BBOX_PAD = 1.5
 DZI_SCALE = 0.25
 DZI_SHIFT = 0.25
@@ -194,8 +199,13 @@ def shuffle(samples: Iterable[dict], bufsize: int, rng: random.Random) -> Iterat
     yield from buf
 
 
+MAP_CHANNELS = tuple(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]) + tuple(cv.MASK_CHANNELS)
+"""Channels of the resampled map stack: 9 coordinates (nocs, ivfc, ball) then the 4 masks."""
+
+
 def decode(raw: dict) -> dict:
-    """Raw members -> {'meta': JSON dict, 'maps': channel -> (h, w) float32, 'rgb': (h, w, 3) uint8}."""
+    """Raw members -> {'meta': JSON dict, 'maps': channel -> (h, w) float32, 'rgb': (h, w, 3) uint8,
+    'stack': (13, h, w) float32 of MAP_CHANNELS (the 'maps' arrays are views of it), 'rgb_chw': (3, h, w) uint8}."""
     where = f"{raw['__shard__']}: sample {raw['__key__']}"
     missing = [m for m in MEMBERS if m not in raw]
     if missing:
@@ -206,11 +216,13 @@ def decode(raw: dict) -> dict:
         rgb = np.asarray(Image.open(io.BytesIO(raw[cv.MEMBER_RGB])).convert("RGB"))
     except Exception as e:  # json, EXR or PNG decoding
         raise DataError(f"{where}: cannot decode ({e})") from None
-    need = [c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]] + list(cv.MASK_CHANNELS)
-    lacking = [c for c in need if c not in maps]
+    lacking = [c for c in MAP_CHANNELS if c not in maps]
     if lacking:
         raise DataError(f"{where}: EXR lacks channel(s) {', '.join(lacking)}")
-    return {"meta": meta, "maps": maps, "rgb": rgb, "key": raw["__key__"]}
+    stack = torch.from_numpy(np.stack([maps[c] for c in MAP_CHANNELS]).astype(np.float32))
+    maps = {c: stack[i].numpy() for i, c in enumerate(MAP_CHANNELS)}            # views into the stack
+    rgb_chw = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))
+    return {"meta": meta, "maps": maps, "rgb": rgb, "key": raw["__key__"], "stack": stack, "rgb_chw": rgb_chw}
 
 
 def sample_rng(seed: int, epoch: int, key: str) -> np.random.Generator:
@@ -224,13 +236,15 @@ def bbox_center_size(meta: dict) -> tuple[np.ndarray, float, float]:
     return np.array([(x1 + x2) / 2, (y1 + y2) / 2]), x2 - x1, y2 - y1
 
 
-def dzi_crop(meta: dict, rng: np.random.Generator | None) -> tuple[np.ndarray, float]:
-    """Square input crop (centre (2,) px, side px) in source pixels: GIVEPose's DZI with rng, the eval crop if None."""
+def dzi_crop(meta: dict, rng: np.random.Generator | None, scale_range: float = DZI_SCALE,
+             shift_range: float = DZI_SHIFT) -> tuple[np.ndarray, float]:
+    """Square input crop (centre (2,) px, side px) in source pixels: GIVEPose's DZI with rng (scale 1 +- scale_range,
+    shift +- shift_range x (w, h)), the eval crop if rng is None."""
     c, w, h = bbox_center_size(meta)
     side = BBOX_PAD * max(w, h)
     if rng is not None:
-        scale = 1.0 + DZI_SCALE * rng.uniform(-1.0, 1.0)
-        shift = DZI_SHIFT * rng.uniform(-1.0, 1.0, size=2)
+        scale = 1.0 + scale_range * rng.uniform(-1.0, 1.0)
+        shift = shift_range * rng.uniform(-1.0, 1.0, size=2)
         c = c + np.array([w, h]) * shift
         side = side * scale
     return c, float(side)
@@ -295,28 +309,29 @@ def model_points(maps: dict, meta: dict, rng: np.random.Generator, n: int = N_PO
     raise DataError(f"sample {meta.get('key')}: no covered pixel in any coordinate map")
 
 
+_MEAN = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+_STD = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+
+
 def make_sample(dec: dict, input_size: int, train: bool, seed: int, epoch: int,
-                mean_sizes: dict[int, np.ndarray]) -> dict:
-    """Decoded sample -> the network's sample dict (one row of the batch contract; see :func:`collate`)."""
+                mean_sizes: dict[int, np.ndarray], map_size: int = MAP_SIZE,
+                dzi: tuple[float, float] = (DZI_SCALE, DZI_SHIFT)) -> dict:
+    """Decoded sample -> the network's sample dict (one row of the batch contract; see :func:`collate`);
+    RGB at input_size, maps / masks / coord2d at map_size; dzi = (scale range, shift range) at train time."""
     meta, maps = dec["meta"], dec["maps"]
     key = dec["key"]
     rng = sample_rng(seed, epoch, key)
-    center, side = dzi_crop(meta, rng if train else None)
+    center, side = dzi_crop(meta, rng if train else None, *dzi)
     K = np.asarray(meta["K"], dtype=np.float64)
     crop = meta["crop"]
     # RGB: bilinear, to input_size
-    rgb = torch.from_numpy(np.ascontiguousarray(dec["rgb"].transpose(2, 0, 1))).float() / 255.0
-    rgb = _resample(rgb, _crop_grid(center, side, input_size), _affine(crop["K_rgb"], K), "bilinear")
+    rgb = _resample(dec["rgb_chw"].float() / 255.0, _crop_grid(center, side, input_size), _affine(crop["K_rgb"], K), "bilinear")
     if train:
         rgb = color_augment(rgb, rng)
-    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
-    rgb = (rgb - mean) / std
-    # maps and masks: nearest, to 64 x 64
-    names = [c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]] + list(cv.MASK_CHANNELS)
-    stack = torch.from_numpy(np.stack([maps[c] for c in names]).astype(np.float32))
-    grid_map = _crop_grid(center, side, MAP_SIZE)
-    out_maps = _resample(stack, grid_map, _affine(crop["K_map"], K), "nearest")
+    rgb = (rgb - _MEAN) / _STD
+    # maps and masks: nearest, to map_size x map_size
+    grid_map = _crop_grid(center, side, int(map_size))
+    out_maps = _resample(dec["stack"], grid_map, _affine(crop["K_map"], K), "nearest")
     W, H = meta.get("image_size") or IMAGE_SIZES.get(meta.get("dataset"), cv.NOCS_IMAGE_SIZE)
     coord2d = np.stack([2 * grid_map[..., 0] / W - 1, 2 * grid_map[..., 1] / H - 1]).astype(np.float32)
     # targets
@@ -389,12 +404,16 @@ class ShardDataset(IterableDataset):
     shards      : anything :func:`list_shards` accepts; input_size : RGB side S (px); seed : base seed
     mean_sizes  : class id -> (3,) category mean size (default: :func:`category_mean_sizes` of these shards)
     shuffle_buffer : samples held by each worker's shuffle buffer (train only)
+    map_size    : side of the output maps / masks / coord2d (the model's map_size)
+    cache       : keep decoded samples in memory after their first decode (see the module docstring)
+    dzi         : (scale range, shift range) of the train-time DZI (GIVEPose: 0.25, 0.25)
     Use :meth:`set_epoch` before each epoch; ``skip_batches`` resumes mid-epoch exactly (same batch size and
     worker count) without decoding the skipped samples.
     """
 
     def __init__(self, shards, input_size: int = 256, train: bool = True, seed: int = 0,
-                 mean_sizes: dict | None = None, shuffle_buffer: int = 256):
+                 mean_sizes: dict | None = None, shuffle_buffer: int = 256, map_size: int = MAP_SIZE,
+                 cache: bool = False, dzi: tuple[float, float] = (DZI_SCALE, DZI_SHIFT)):
         super().__init__()
         self.shards = list_shards(shards)
         self.counts = [count_samples(s) for s in self.shards]
@@ -404,6 +423,10 @@ class ShardDataset(IterableDataset):
         ms = mean_sizes if mean_sizes is not None else category_mean_sizes(self.shards)
         self.mean_sizes = {int(k): np.asarray(v, dtype=np.float32) for k, v in ms.items()}
         self.shuffle_buffer = int(shuffle_buffer)
+        self.map_size = int(map_size)
+        self.cache = bool(cache)
+        self.dzi = (float(dzi[0]), float(dzi[1]))
+        self._decoded: dict[tuple[str, str], dict] = {}
         self.epoch = 0
         self.skip_batches = 0
         self.batch_size = 1
@@ -447,7 +470,11 @@ class ShardDataset(IterableDataset):
 
         def gen():
             for i, first, stride in plan(counts, unit, units):
-                yield from iter_raw(shards[i], first, stride)
+                if self.cache and shards[i] in self._cached_shards:
+                    keys = self._cached_shards[shards[i]][first::stride]
+                    yield from ({"__key__": k, "__shard__": shards[i], "__cached__": True} for k in keys)
+                else:
+                    yield from iter_raw(shards[i], first, stride)
 
         it = gen()
         if self.train:
@@ -457,7 +484,39 @@ class ShardDataset(IterableDataset):
             if j >= skip:
                 yield raw
 
+    @property
+    def _cached_shards(self) -> dict[str, list[str]]:
+        if not hasattr(self, "_shard_keys"):
+            self._shard_keys: dict[str, list[str]] = {}
+        return self._shard_keys
+
+    def fill_cache(self, progress: bool = False) -> None:
+        """Decode every sample of every shard into the in-memory cache now (no-op without ``cache``). Call it in
+        the main process before a DataLoader starts workers so that they share the decoded samples."""
+        if not self.cache:
+            return
+        from tqdm import tqdm
+        bar = tqdm(total=len(self), desc="decode", unit="sample", disable=not progress, dynamic_ncols=True)
+        for shard in self.shards:
+            if shard in self._cached_shards:
+                bar.update(len(self._cached_shards[shard]))
+                continue
+            keys = []
+            for raw in iter_raw(shard):
+                self._decoded[(shard, raw["__key__"])] = decode(raw)
+                keys.append(raw["__key__"])
+                bar.update(1)
+            self._cached_shards[shard] = keys
+        bar.close()
+
+    def _decode(self, raw: dict) -> dict:
+        if raw.get("__cached__"):
+            return self._decoded[(raw["__shard__"], raw["__key__"])]
+        return decode(raw)
+
     def __iter__(self) -> Iterator[dict]:
+        self.fill_cache()
         unit, units = unit_info()
         for raw in self.raw_samples(unit, units):
-            yield make_sample(decode(raw), self.input_size, self.train, self.seed, self.epoch, self.mean_sizes)
+            yield make_sample(self._decode(raw), self.input_size, self.train, self.seed, self.epoch,
+                              self.mean_sizes, self.map_size, self.dzi)
