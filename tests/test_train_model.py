@@ -86,8 +86,11 @@ def make_batch(B=4, S=128, M=64, seed=0, upright=False):
 
 
 def tiny_config(**kw):
-    """cpu-small widths at a 64-pixel input (2x2 features) to keep the tests fast."""
-    return ModelConfig.preset("cpu-small", input_size=64, **kw)
+    """The cpu-small preset (64-pixel input, 2x2 features, 32x32 maps: M_TINY)."""
+    return ModelConfig.preset("cpu-small", input_size=64, map_size=M_TINY, **kw)
+
+
+M_TINY = 32
 
 
 def test_batch_maps_are_consistent_with_pose():
@@ -109,15 +112,16 @@ def test_variant_shapes_and_gradients(variant):
     torch.manual_seed(0)
     cfg = tiny_config(variant=variant)
     model = GIVEPose(cfg)
-    b = make_batch(B=2, S=64)
+    b = make_batch(B=2, S=64, M=M_TINY)
     out = model(b)
-    assert out["nocs"].shape == (2, 3, 64, 64) and out["ivfc"].shape == (2, 3, 64, 64)
+    assert out["nocs"].shape == (2, 3, M_TINY, M_TINY) and out["ivfc"].shape == (2, 3, M_TINY, M_TINY)
     assert out["rot6d"].shape == (2, 6) and out["site"].shape == (2, 3) and out["size"].shape == (2, 3)
     for k in ("R", "R_allo"):
         eye = torch.eye(3).expand(2, 3, 3)
         assert torch.allclose(out[k].transpose(1, 2) @ out[k], eye, atol=1e-5)
     assert torch.allclose(out["R"], G.allo_to_ego(out["R_allo"], out["t_over_s"]), atol=1e-6)
-    assert torch.allclose(out["t_over_s"], G.site_decode(out["site"], b["crop_center"], b["crop_size"], b["K"]))
+    assert torch.allclose(out["t_over_s"], G.site_decode(out["site"], b["crop_center"], b["crop_size"], b["K"],
+                                                         M_TINY))
     losses = compute_losses(out, b, cfg)
     assert set(losses) == {"rot", "pm", "trans", "size", "nocs", "ivfc", "total"}
     assert all(torch.isfinite(v) for v in losses.values())
@@ -132,7 +136,7 @@ def test_variant_shapes_and_gradients(variant):
 
 
 def test_loss_weights_per_variant():
-    b = make_batch(B=2, S=64)
+    b = make_batch(B=2, S=64, M=M_TINY)
     torch.manual_seed(0)
     out = GIVEPose(tiny_config()).eval()(b)
     parts = compute_losses(out, b, tiny_config())
@@ -150,7 +154,7 @@ def test_oracle_shapes(oracle):
     cfg = tiny_config(oracle=oracle)
     model = GIVEPose(cfg)
     assert not hasattr(model, "backbone")
-    b = make_batch(B=2, S=64)
+    b = make_batch(B=2, S=64, M=M_TINY)
     out = model(b)
     assert out["nocs"] is None and out["ivfc"] is None and out["R"].shape == (2, 3, 3)
     assert torch.equal(out["size"], b["mean_size"])

@@ -1,10 +1,8 @@
 """The cpu-small GIVEPose overfits 16 consistent synthetic samples: total loss falls by >= 10x.
 
-Widths are the cpu-small preset's except the decoders (16 channels); the input crop (32 px) and map size (32)
-are reduced so it runs in about 40 s on one idle CPU thread (93 s measured at load average 8.5 on 2 cores).
-Samples: sphere NOCS/IVFC/Ball maps ray-cast from tabletop-like poses, RGB = the NOCS map
-(test_train_model.make_batch). Training stops as soon as the mean loss of the last 5 steps is 10x
-below the first step's loss.
+The cpu-small preset as it is (resnet-tiny, 64 px input, 32 px maps, the demo's network). Samples: sphere
+NOCS/IVFC/Ball maps ray-cast from tabletop-like poses, RGB = the NOCS map (test_train_model.make_batch). Training
+stops as soon as the mean loss of the last 5 steps is 10x below the first step's loss.
 """
 import time
 
@@ -20,7 +18,7 @@ torch.set_num_threads(1)
 
 def test_cpu_small_overfits_16_samples():
     torch.manual_seed(0)
-    cfg = ModelConfig.preset("cpu-small", input_size=32, map_size=32, head_channels=16)
+    cfg = ModelConfig.preset("cpu-small")
     model = GIVEPose(cfg)
     batch = make_batch(B=16, S=cfg.input_size, M=cfg.map_size, seed=1, upright=True)
     max_steps = 200

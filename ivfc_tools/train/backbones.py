@@ -1,6 +1,7 @@
 """Image backbones in pure torch (no torchvision/timm at run time), all with output stride 32.
 
 ``build_backbone(name)`` -> module with attribute ``C_out``; forward (B, 3, S, S) -> (B, C_out, S/32, S/32).
+  resnet-tiny   ResNet (BasicBlock, layers 1-1-1-1) at width 16: C_out 128 (~0.3 M params), the demo's CPU backbone
   resnet-small  ResNet (BasicBlock, layers 2-2-2-2) at width 32: C_out 256 (~2.8 M params), for CPU
   resnet18      torchvision ResNet-18 layout and width: C_out 512
   convnext-tiny ConvNeXt-T (depths 3-3-9-3, dims 96..768): C_out 768
@@ -137,6 +138,7 @@ class ConvNeXt(nn.Module):
 
 
 BACKBONES = {
+    "resnet-tiny": lambda **kw: ResNet((1, 1, 1, 1), width=16),
     "resnet-small": lambda **kw: ResNet((2, 2, 2, 2), width=32),
     "resnet18": lambda **kw: ResNet((2, 2, 2, 2), width=64),
     "convnext-tiny": lambda drop_path_rate=0.0: ConvNeXt((3, 3, 9, 3), (96, 192, 384, 768), drop_path_rate),

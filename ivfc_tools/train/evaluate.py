@@ -127,7 +127,7 @@ def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_
     model, config = load_model(checkpoint, untrained, device)
     mcfg = model.cfg
     ds = ShardDataset(shards, input_size=mcfg.input_size, train=False, seed=config["train"]["seed"],
-                      mean_sizes={int(k): v for k, v in config["mean_sizes"].items()})
+                      mean_sizes={int(k): v for k, v in config["mean_sizes"].items()}, map_size=mcfg.map_size)
     preds = predict(model, ds, device, batch_size, workers, progress)
     out = Path(out)
     res_dir = out / "results"

@@ -92,9 +92,10 @@ class ModelConfig:
 
 PRESETS = {
     "paper": dict(backbone="convnext-base", input_size=256),
-    "cpu-small": dict(backbone="resnet-small", input_size=128, head_channels=32, enc_channels=(32, 32, 64),
-                      fuse_channels=64, vit_dim=64, vit_depth=2, pose_channels=64, pose_fc=(256, 128),
-                      size_hidden=64),
+    # ~0.2 s per training iteration at batch 16 on one CPU thread (the full architecture at reduced widths)
+    "cpu-small": dict(backbone="resnet-tiny", input_size=64, map_size=32, head_channels=16, enc_channels=(16, 16, 32),
+                      fuse_channels=32, vit_dim=32, vit_depth=2, pose_channels=32, pose_fc=(128, 64),
+                      size_hidden=32),
 }
 
 

@@ -34,11 +34,14 @@ LOG = "log.jsonl"
 
 PRESETS: dict[str, dict] = {
     # the paper's setting (REFERENCE §4): 300 epochs of 16k images, batch 48, Ranger lr 1e-3 wd 0.01
-    "paper": dict(model="paper", batch_size=48, lr=1e-3, weight_decay=0.01, epochs=300, epoch_samples=16000,
-                  warmup=100, anneal_from=0.72, clip=5.0, workers=8),
-    # a few minutes on 2 CPU cores (small ResNet, 128 px input, 64 px maps)
-    "cpu-small": dict(model="cpu-small", batch_size=16, lr=1e-3, weight_decay=0.01, epochs=30, epoch_samples=None,
-                      warmup=20, anneal_from=0.72, clip=5.0, workers=0),
+    "paper": dict(model="paper", batch_size=48, lr=1e-3, weight_decay=0.01, epochs=300, iters=None,
+                  epoch_samples=16000, warmup=100, anneal_from=0.72, clip=5.0, workers=8, threads=None, cache=False,
+                  dzi=(0.25, 0.25)),
+    # ~4 minutes on 2 CPU cores (tiny ResNet, 64 px input, 32 px maps): one data worker + one torch thread,
+    # decoded samples cached in memory; a short run needs a large lr
+    "cpu-small": dict(model="cpu-small", batch_size=16, lr=5e-3, weight_decay=0.01, epochs=None, iters=1000,
+                      epoch_samples=None, warmup=50, anneal_from=0.6, clip=5.0, workers=1, threads=1, cache=True,
+                      dzi=(0.25, 0.25)),
 }
 
 
@@ -66,6 +69,9 @@ class TrainConfig:
     warmup: int | None = None
     anneal_from: float | None = None
     clip: float | None = None
+    threads: int | None = None            # torch intra-op threads (None in the preset: leave torch's default)
+    cache: bool | None = None             # keep decoded training samples in memory (ShardDataset cache)
+    dzi: tuple | None = None              # train-time DZI (scale range, shift range); GIVEPose (0.25, 0.25)
     log_every: int = 10
     ckpt_every: int = 200
     device: str | None = None
@@ -76,11 +82,12 @@ class TrainConfig:
             raise TrainError(f"unknown preset {self.preset!r}; choose from {sorted(PRESETS)}")
         p = PRESETS[self.preset]
         d = asdict(self)
-        for k in ("batch_size", "lr", "weight_decay", "workers", "epoch_samples", "warmup", "anneal_from", "clip"):
+        for k in ("batch_size", "lr", "weight_decay", "workers", "epoch_samples", "warmup", "anneal_from", "clip",
+                  "threads", "cache", "dzi"):
             if d[k] is None:
                 d[k] = p[k]
         if d["epochs"] is None and d["iters"] is None:
-            d["epochs"] = p["epochs"]
+            d["epochs"], d["iters"] = p["epochs"], p["iters"]
         d["shards"] = list_shards(self.shards)
         return TrainConfig(**d)
 
@@ -237,6 +244,8 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
         raise TrainError(f"{run}: already holds a checkpoint; pass --resume to continue it or choose another --out")
     run.mkdir(parents=True, exist_ok=True)
     device = pick_device(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
     ckpt = None
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
@@ -248,7 +257,10 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
     else:
         mean_sizes = category_mean_sizes(cfg.shards)
 
-    ds = ShardDataset(cfg.shards, input_size=mcfg.input_size, train=True, seed=cfg.seed, mean_sizes=mean_sizes)
+    ds = ShardDataset(cfg.shards, input_size=mcfg.input_size, train=True, seed=cfg.seed, mean_sizes=mean_sizes,
+                      map_size=mcfg.map_size, cache=bool(cfg.cache), dzi=tuple(cfg.dzi))
+    if cfg.cache:   # cached raw samples are tiny: shuffle the whole epoch (no shard-by-shard drift in a batch)
+        ds.shuffle_buffer = len(ds)
     ipe = ds.batches_per_epoch(cfg.batch_size, cfg.workers)
     if cfg.epoch_samples:
         ipe = min(ipe, cfg.epoch_samples // cfg.batch_size)
@@ -281,6 +293,7 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
                      "iteration": it, "epoch": epoch, "iter_in_epoch": in_epoch, "rng": _rng_state(),
                      "config": config, "done": it >= total}, ckpt_path)
 
+    ds.fill_cache(progress=progress)      # decode once in this process; forked workers share it
     model.train()
     bar = tqdm(total=total, initial=it, desc=f"train {cfg.preset}/{cfg.oracle or cfg.variant}", unit="it",
                disable=not progress, dynamic_ncols=True)
