@@ -1,76 +1,31 @@
-"""Consensus mesh from a prior point set: normals -> outward orientation -> Poisson -> trimming -> clean-up.
+"""Consensus mesh from a prior point set: closed solid -> oriented samples -> Poisson -> trimming -> smoothing.
 
-points : (n, 3) float, NOCS frame. The mesh stays in NOCS space. Everything here is deterministic:
-open3d's Poisson runs with ``n_threads=1`` (it is bit-reproducible only single-threaded), pymeshlab's with
-``threads=1``; orientation uses fixed grids and sorted label propagation.
+points : (n, 3) float, NOCS frame. The mesh stays in NOCS space. The solid and its outward normals come from
+a morphological closing on a voxel grid (:mod:`ivfc_tools.prior.solid`), so no normal-orientation heuristic
+is involved. Everything is deterministic: open3d's Poisson runs with ``n_threads=1`` (it is bit-reproducible
+only single-threaded), pymeshlab's with ``threads=1``.
 """
 from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
 import trimesh
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 RECONSTRUCTORS = ("open3d", "pymeshlab")
-POISSON_LADDER = ((2.0, 10.0), (2.0, 8.0), (2.0, 6.0), (1.6, 10.0), (2.0, 4.0), (2.0, 2.0), (1.6, 4.0))
-"""(scale, point_weight) tried in order until the cleaned mesh is watertight and manifold."""
+CLOSING_RADII = (0.03, 0.025, 0.02)
+"""Closing radii tried in order (largest = smoothest) until the mesh is watertight, manifold and within
+``max_dist`` of the prior points."""
 
 
-def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
-    """Unoriented unit normals (n, 3) by PCA over the k nearest neighbours."""
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k))
-    return np.asarray(pc.normals).copy()
-
-
-def _exterior_depth(points: np.ndarray, res: int):
-    """Distance (res^3 grid, NOCS units) to the exterior of the dilated point set; returns (D, lo, h, r)."""
-    tree = cKDTree(points)
-    r = 1.8 * float(np.median(tree.query(points, 2)[0][:, 1]))  # dilation radius: closes gaps between samples
-    lo = float(points.min()) - 2 * r - 0.05
-    hi = float(points.max()) + 2 * r + 0.05
-    g = np.linspace(lo, hi, res)
-    h = g[1] - g[0]
-    grid = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
-    occupied = (tree.query(grid, 1, distance_upper_bound=r)[0] < r).reshape(res, res, res)
-    labels, _ = ndimage.label(~occupied)
-    faces = [labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, 0], labels[:, :, -1]]
-    border = np.unique(np.concatenate([f.ravel() for f in faces]))
-    exterior = np.isin(labels, border[border > 0])
-    return ndimage.distance_transform_edt(~exterior) * h, lo, h, r
-
-
-def orient_outward(points: np.ndarray, normals: np.ndarray, res: int = 96, k: int = 12) -> np.ndarray:
-    """Flip normals (n, 3) to point out of the shape.
-
-    The exterior is the flood fill (from the grid border) of space farther than r from every point; a normal
-    points outward when stepping along it decreases the distance to that exterior. Points where the test is
-    a tie take the sign voted by their oriented neighbours (k-NN, weighted by normal agreement).
-    """
-    p = np.asarray(points, dtype=np.float64)
-    n = np.asarray(normals, dtype=np.float64)
-    D, lo, h, r = _exterior_depth(p, res)
-
-    def depth(q):
-        return ndimage.map_coordinates(D, ((q - lo) / h).T, order=1, mode="nearest")
-
-    step = 0.5 * r
-    diff = depth(p - step * n) - depth(p + step * n)
-    s = np.where(np.abs(diff) > 1e-9, np.sign(diff), 0.0)
-    if not np.any(s):
-        s[:] = np.sign(np.einsum("ij,ij->i", n, p - p.mean(0))) + (np.einsum("ij,ij->i", n, p - p.mean(0)) == 0)
-    idx = cKDTree(p).query(p, k + 1)[1][:, 1:]
-    for _ in range(len(p)):
-        amb = np.flatnonzero(s == 0)
-        if not len(amb):
-            break
-        vote = (np.einsum("akd,ad->ak", n[idx[amb]], n[amb]) * s[idx[amb]]).sum(1)
-        if not np.any(vote != 0):
-            break
-        s[amb] = np.sign(vote)
-    s[s == 0] = 1.0
-    return n * s[:, None]
+def closest_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance (n,), nearest face id (n,)) from points (n, 3) to the mesh surface (open3d, exact)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    q = np.asarray(points, dtype=np.float32)
+    ans = scene.compute_closest_points(o3d.core.Tensor(q))
+    d = np.linalg.norm(ans["points"].numpy().astype(np.float64) - q, axis=1)
+    return d, ans["primitive_ids"].numpy().astype(np.int64)
 
 
 def poisson_open3d(points, normals, depth: int = 8, scale: float = 2.0, point_weight: float = 4.0):
@@ -100,85 +55,138 @@ def poisson_pymeshlab(points, normals, depth: int = 8, scale: float = 2.0, point
     return v, m.face_matrix().astype(np.int64).copy(), q
 
 
-def trim_and_clean(vertices, faces, density, points, density_quantile: float = 0.05) -> tuple[trimesh.Trimesh, dict]:
+def trim_and_clean(vertices, faces, density, points, density_quantile: float = 0.05,
+                   min_share: float = 0.02) -> tuple[trimesh.Trimesh, dict]:
     """Low-density trimming that keeps the mesh watertight, then clean-up.
 
-    Trimming works per connected component (cutting vertices out would open holes): a component is kept
-    when it is watertight and either is the largest or holds >= 2% of the prior points as nearest surface
-    and has median density above the ``density_quantile`` of all vertices. Duplicate/degenerate faces are
-    removed and the winding made consistent and outward (positive volume).
+    Trimming works per connected component (cutting vertices out would open holes): the largest component
+    is kept, another one when it is watertight, is the nearest surface of >= ``min_share`` of the prior
+    points and its median density is above the ``density_quantile`` of all vertices. Coincident vertices
+    are merged and faces that become degenerate by index (or duplicated) are dropped, which keeps a closed
+    surface closed; the winding is made consistent and outward (positive volume).
     """
-    m = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=True)
-    m.update_faces(m.nondegenerate_faces())
-    m.update_faces(m.unique_faces())
-    m.remove_unreferenced_vertices()
-    dens_v = np.asarray(density, dtype=np.float64)
-    # density per merged vertex: nearest original vertex (process=True may merge/reorder)
-    dens = dens_v[cKDTree(np.asarray(vertices, dtype=np.float64)).query(m.vertices, 1)[1]]
-    thresh = float(np.quantile(dens, density_quantile))
-    labels = trimesh.graph.connected_component_labels(m.face_adjacency, node_count=len(m.faces))
-    n_comp = int(labels.max()) + 1
-    sizes = np.bincount(labels, minlength=n_comp)
-    order = sorted(range(n_comp), key=lambda i: (-sizes[i], tuple(np.round(m.vertices[m.faces[labels == i]].min((0, 1)), 9))))
-    tri = trimesh.proximity.closest_point(m, np.asarray(points, dtype=np.float64))[2]
-    share = np.bincount(labels[tri], minlength=n_comp) / len(tri)
-    keep, dropped = [], 0
-    for rank, i in enumerate(order):
-        c = m.submesh([np.flatnonzero(labels == i)], append=True)
-        cd = dens[np.unique(m.faces[labels == i])]
-        if c.is_watertight and (rank == 0 or (share[i] >= 0.02 and np.median(cd) > thresh)):
-            keep.append(c)
-        else:
-            dropped += 1
-    comps = [m.submesh([np.flatnonzero(labels == order[0])], append=True)]
-    if not keep:
-        keep = [comps[0]]
-    out = trimesh.util.concatenate(keep) if len(keep) > 1 else keep[0]
-    out = trimesh.Trimesh(out.vertices, out.faces, process=True)
-    trimesh.repair.fix_winding(out)
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    dens = np.asarray(density, dtype=np.float64)
+    m = trimesh.Trimesh(v, f, process=False)
+    labels = trimesh.graph.connected_component_labels(m.face_adjacency, node_count=len(f))
+    n_comp = int(labels.max()) + 1 if len(labels) else 0
+    thresh = float(np.quantile(dens, density_quantile)) if len(dens) else 0.0
+    keep_faces = np.ones(len(f), dtype=bool)
+    dropped = 0
+    if n_comp > 1:
+        sizes = np.bincount(labels, minlength=n_comp)
+        lo_corner = np.array([v[f[labels == i]].min((0, 1)) for i in range(n_comp)])
+        order = sorted(range(n_comp), key=lambda i: (-sizes[i], *np.round(lo_corner[i], 9)))
+        tri = closest_surface(m, points)[1]
+        share = np.bincount(labels[tri], minlength=n_comp) / len(tri)
+        keep_faces[:] = False
+        for rank, i in enumerate(order):
+            sel = labels == i
+            if rank == 0:
+                keep_faces |= sel
+                continue
+            c = trimesh.Trimesh(v, f[sel], process=False)
+            if share[i] >= min_share and np.median(dens[np.unique(f[sel])]) > thresh and c.is_watertight:
+                keep_faces |= sel
+            else:
+                dropped += 1
+    out = trimesh.Trimesh(v, f[keep_faces], process=False)
+    out.merge_vertices(digits_vertex=10)
+    out.update_faces(out.unique_faces())
+    ok = (out.faces[:, 0] != out.faces[:, 1]) & (out.faces[:, 1] != out.faces[:, 2]) & \
+        (out.faces[:, 0] != out.faces[:, 2])
+    out.update_faces(ok)
+    out.remove_unreferenced_vertices()
+    if not out.is_winding_consistent:
+        trimesh.repair.fix_winding(out)
     if out.volume < 0:
         out.invert()
     out = trimesh.Trimesh(np.ascontiguousarray(out.vertices, dtype=np.float64),
                           np.ascontiguousarray(out.faces, dtype=np.int64), process=False)
-    return out, {"components_kept": len(keep), "components_dropped": dropped, "density_threshold": thresh}
+    return out, {"components_kept": n_comp - dropped, "components_dropped": dropped, "density_threshold": thresh}
+
+
+def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
+    """Quadric edge-collapse (open3d, deterministic) to at most ``max_faces`` faces."""
+    if len(mesh.faces) <= max_faces:
+        return mesh
+    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices, dtype=np.float64)),
+                                   o3d.utility.Vector3iVector(np.asarray(mesh.faces, dtype=np.int32)))
+    om = om.simplify_quadric_decimation(int(max_faces))
+    return trimesh.Trimesh(np.asarray(om.vertices).copy(), np.asarray(om.triangles).astype(np.int64), process=False)
 
 
 def is_manifold(mesh: trimesh.Trimesh) -> bool:
-    """Edge-manifold (every edge in exactly two faces) and vertex-manifold (one fan per vertex)."""
-    e = np.sort(mesh.edges, axis=1)
-    _, counts = np.unique(e, axis=0, return_counts=True)
-    if len(counts) == 0 or not np.all(counts == 2):
+    """Closed 2-manifold: every edge in exactly two faces and one fan of faces around every used vertex.
+
+    Vertex test: the link edges (b, c) of the faces (v, b, c) around v connect the half-edges (v, b) and
+    (v, c); a manifold vertex's link is one cycle, so the number of connected fans equals the vertex count.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    if len(f) == 0:
         return False
-    # vertex fans: the faces around each vertex must form one connected ring
-    import pymeshlab
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(e[:, 0] * (f.max() + 1) + e[:, 1], return_counts=True)
+    if not np.all(counts == 2):
+        return False
+    n = int(f.max()) + 1
+    rot = [f, f[:, [1, 2, 0]], f[:, [2, 0, 1]]]  # (v, b, c) for each corner
+    v = np.concatenate([r[:, 0] for r in rot])
+    b = np.concatenate([r[:, 1] for r in rot])
+    c = np.concatenate([r[:, 2] for r in rot])
+    keys, inv = np.unique(np.concatenate([v * n + b, v * n + c]), return_inverse=True)
+    m = len(v)
+    g = coo_matrix((np.ones(m), (inv[:m], inv[m:])), shape=(len(keys), len(keys)))
+    n_fans = connected_components(g, directed=False)[0]
+    return bool(n_fans == len(np.unique(f)))
 
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=mesh.vertices, face_matrix=mesh.faces))
-    topo = ms.get_topological_measures()
-    return bool(topo["non_two_manifold_vertices"] == 0 and topo["non_two_manifold_edges"] == 0)
 
+def build_consensus(points: np.ndarray, depth: int = 8, recon: str = "open3d", radii=CLOSING_RADII,
+                    delta: float = 0.0045, grid: float = 0.004, taubin: int = 10, max_dist: float = 0.01,
+                    n_samples: int = 20000, max_faces: int = 60000) -> tuple[trimesh.Trimesh, dict]:
+    """Prior points (n, 3) NOCS -> watertight consensus Trimesh (NOCS) and an info dict.
 
-def build_consensus(points: np.ndarray, depth: int = 8, recon: str = "open3d", k: int = 16,
-                    orient_res: int = 96) -> tuple[trimesh.Trimesh, dict]:
-    """Prior points (n, 3) NOCS -> watertight consensus Trimesh (NOCS) and an info dict."""
+    Closed solid of the points (:mod:`solid`: closing radius r from ``radii``, skin ``delta``, grid spacing
+    ``grid``) -> ``n_samples`` oriented surface points (normals = field gradient, outward) -> screened
+    Poisson (``depth``) -> component trimming -> quadric decimation to <= ``max_faces`` -> ``taubin`` Taubin
+    smoothing iterations. The first r whose
+    mesh is watertight, manifold and has mean prior->mesh distance <= ``max_dist`` wins; otherwise the
+    watertight+manifold one with the smallest distance (else the last).
+    """
     if recon not in RECONSTRUCTORS:
         raise ValueError(f"unknown reconstructor {recon!r} (expected one of {', '.join(RECONSTRUCTORS)})")
+    from . import solid
+
     pts = np.asarray(points, dtype=np.float64)
-    normals = orient_outward(pts, estimate_normals(pts, k), res=orient_res)
     fn = poisson_open3d if recon == "open3d" else poisson_pymeshlab
     best = None
-    for attempt, (scale, weight) in enumerate(POISSON_LADDER):
-        v, f, dens = fn(pts, normals, depth=depth, scale=scale, point_weight=weight)
+    for attempt, r in enumerate(radii):
+        field = solid.closing_field(pts, r=r, delta=delta, h=grid)
+        q, n = solid.surface_samples(field, max_points=n_samples)
+        v, f, dens = fn(q, n, depth=depth, scale=1.3, point_weight=4.0)
         if len(f) == 0:
             continue
         mesh, info = trim_and_clean(v, f, dens, pts)
-        info.update(recon=recon, depth=depth, normals_k=k, orient_grid=orient_res, poisson_scale=scale,
-                    poisson_point_weight=weight, attempt=attempt)
-        ok = mesh.is_watertight and is_manifold(mesh)
-        if best is None or ok:
-            best = (mesh, info)
-        if ok:
+        info.update(max_faces=max_faces, recon=recon, depth=depth, closing_radius=r, skin=delta, grid=grid,
+                    samples=int(len(q)), taubin_iterations=taubin, poisson_scale=1.3, poisson_point_weight=4.0,
+                    attempt=attempt, poisson_faces=int(len(mesh.faces)))
+        ok = bool(mesh.is_watertight and is_manifold(mesh))
+        if ok:  # decimate and smooth only a closed surface (both keep it closed; checked again below)
+            mesh = decimate(mesh, max_faces)
+            if taubin:
+                trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=0.53, iterations=taubin)
+            ok = bool(mesh.is_watertight and is_manifold(mesh))
+        dist = float(closest_surface(mesh, pts)[0].mean())
+        info["prior_to_mesh_mean"] = dist
+        key = (ok, ok and dist <= max_dist, -dist if ok else 0.0)
+        if best is None or key > best[0]:
+            best = (key, mesh, info)
+        if ok and dist <= max_dist:
             break
     if best is None:
         raise ValueError("Poisson reconstruction produced no faces")
-    return best
+    return best[1], best[2]

@@ -5,12 +5,12 @@ import numpy as np
 import trimesh
 
 from .chamfer import chamfer_distance, mean_chamfer
-from .consensus import is_manifold
+from .consensus import closest_surface, is_manifold
 
 
 def mesh_report(mesh: trimesh.Trimesh, prior: np.ndarray, clouds=None, seed: int = 0) -> dict:
     """Geometry checks of a consensus mesh against its prior points (n, 3) and instance clouds (m, k, 3)."""
-    d = trimesh.proximity.closest_point(mesh, np.asarray(prior, dtype=np.float64))[1]
+    d = closest_surface(mesh, prior)[0]
     surf = trimesh.sample.sample_surface(mesh, len(prior), seed=seed)[0]
     lo, hi = mesh.bounds
     rep = {
@@ -33,15 +33,20 @@ def mesh_report(mesh: trimesh.Trimesh, prior: np.ndarray, clouds=None, seed: int
     return rep
 
 
-def save_preview(path, mesh: trimesh.Trimesh, prior: np.ndarray, title: str = "") -> None:
-    """PNG: three views (front, side, top) of the mesh coloured by NOCS + 0.5, prior points overlaid."""
+def save_preview(path, mesh: trimesh.Trimesh, prior: np.ndarray, title: str = "", max_faces: int = 6000) -> None:
+    """PNG: three views (front, side, top) of the mesh coloured by NOCS + 0.5, prior points overlaid.
+
+    At most ``max_faces`` faces are drawn (a quadric-decimated copy), which keeps matplotlib fast."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    tri = mesh.vertices[mesh.faces]
+    from .consensus import decimate
+
+    small = decimate(mesh, max_faces)
+    tri = small.vertices[small.faces]
     col = np.clip(tri.mean(1) + 0.5, 0, 1)
     fig = plt.figure(figsize=(9, 3.2), dpi=80)
     for i, (elev, azim, name) in enumerate([(15, -60, "3/4"), (0, -90, "front (+z)"), (90, -90, "top (+y)")]):
