@@ -44,17 +44,18 @@ def _channel_dtype(name: str, half: bool) -> type:
     return np.float16 if half else np.float32
 
 
-_PIXEL_TYPE = {np.dtype(np.uint32): 0, np.dtype(np.float16): 1, np.dtype(np.float32): 2}
+_PIXEL_TYPE = {("u", 4): 0, ("f", 2): 1, ("f", 4): 2}  # (kind, bytes) -> OpenEXR UINT, HALF, FLOAT
 _ZIP_COMPRESSION = 3  # OpenEXR Compression enum: NO 0, RLE 1, ZIPS 2, ZIP 3, PIZ 4
 _ZIP_LINES = 16  # scanlines per ZIP chunk
+_ZERO_BLOCKS: dict[int, bytes] = {}  # compressed all-zero ZIP block of n bytes (per process)
 
 
 def _attr(name: str, type_name: str, value: bytes) -> bytes:
     return name.encode() + b"\0" + type_name.encode() + b"\0" + struct.pack("<i", len(value)) + value
 
 
-def _header(names: list[str], pixels: dict, w: int, h: int, meta_json: str) -> bytes:
-    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _PIXEL_TYPE[pixels[n].dtype], 0, 1, 1)
+def _header(names: list[str], dtypes: dict, w: int, h: int, meta_json: str) -> bytes:
+    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _PIXEL_TYPE[dtypes[n].kind, dtypes[n].itemsize], 0, 1, 1)
                       for n in names) + b"\0"
     box = struct.pack("<iiii", 0, 0, w - 1, h - 1)
     return b"".join([
@@ -82,17 +83,22 @@ def _zip_chunks(rows: np.ndarray) -> list[bytes]:
         if len(part) % _ZIP_LINES:
             groups.append(part[k * _ZIP_LINES:].reshape(1, -1))
         for raw in groups:
-            n = raw.shape[1]
-            half = (n + 1) // 2
+            n = raw.shape[1]  # even: every line holds whole 2- or 4-byte values
+            u = raw.view("<u2")  # (k, n / 2): even byte = low byte, odd byte = high byte
             t = np.empty_like(raw)
-            t[:, :half] = raw[:, 0::2]
-            t[:, half:] = raw[:, 1::2]
+            np.copyto(t[:, :n // 2], u, casting="unsafe")  # uint16 -> uint8 keeps the low byte
+            np.right_shift(u, 8, out=t[:, n // 2:], casting="unsafe")
             p = np.empty_like(t)
             p[:, 0] = t[:, 0]
             np.subtract(t[:, 1:], t[:, :-1], out=p[:, 1:])
             p[:, 1:] += 128
             for r, b in zip(raw, p):
-                z = compress(b)
+                if not r.any():  # an empty band (common: above/below the object); same bytes, compressed once
+                    z = _ZERO_BLOCKS.get(n)
+                    if z is None:
+                        z = _ZERO_BLOCKS[n] = compress(b)
+                else:
+                    z = compress(b)
                 out.append(z if len(z) < n else r.tobytes())
     return out
 
@@ -107,7 +113,7 @@ def encode_exr(channels: dict[str, np.ndarray], meta: dict, half: bool = False) 
     if not channels:
         raise ExrError("<exr>: no channels to write")
     shape = None
-    pixels = {}
+    arrays, dtypes = {}, {}
     for name, arr in channels.items():
         a = np.asarray(arr)
         if a.ndim != 2:
@@ -116,14 +122,20 @@ def encode_exr(channels: dict[str, np.ndarray], meta: dict, half: bool = False) 
             shape = a.shape
         elif a.shape != shape:
             raise ExrError(f"<exr>: channel {name!r} has shape {a.shape}, others {shape}")
-        pixels[name] = np.ascontiguousarray(a, dtype=np.dtype(_channel_dtype(name, half)).newbyteorder("<"))
+        arrays[name], dtypes[name] = a, np.dtype(_channel_dtype(name, half)).newbyteorder("<")
     h, w = shape
     if h == 0 or w == 0:
         raise ExrError(f"<exr>: empty image {shape}")
-    names = sorted(pixels, key=lambda n: n.encode())  # the file's channel order (strcmp)
-    # Each scanline holds every channel's row in channel order: one (h, bytes per line) uint8 table.
-    rows = np.concatenate([pixels[n].view(np.uint8).reshape(h, -1) for n in names], axis=1)
-    header = _header(names, pixels, w, h, json.dumps(meta, sort_keys=True, separators=(",", ":")))
+    names = sorted(arrays, key=lambda n: n.encode())  # the file's channel order (strcmp)
+    # Each scanline holds every channel's row in channel order: one (h, bytes per line) uint8 table, each
+    # channel converted straight into its columns (any input layout or dtype).
+    widths = [w * dtypes[n].itemsize for n in names]
+    rows = np.empty((h, sum(widths)), np.uint8)
+    col = 0
+    for n, nb in zip(names, widths):
+        rows[:, col:col + nb].view(dtypes[n])[:] = arrays[n]
+        col += nb
+    header = _header(names, dtypes, w, h, json.dumps(meta, sort_keys=True, separators=(",", ":")))
     chunks = [struct.pack("<ii", i * _ZIP_LINES, len(d)) + d for i, d in enumerate(_zip_chunks(rows))]
     pos = 8 + len(header) + 8 * len(chunks)
     offsets = []

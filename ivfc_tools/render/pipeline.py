@@ -264,10 +264,14 @@ class Worker:
 _WORKER: Worker | None = None
 
 
+_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+               "LP_NUM_THREADS": "1"}  # llvmpipe: one render thread per worker, no oversubscription
+
+
 def _init_worker(backend: str, params: MapParams, priors: str) -> None:
     global _WORKER
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe: one render thread per worker, no oversubscription
+    for k, v in _WORKER_ENV.items():
+        os.environ.setdefault(k, v)
     _WORKER = Worker(backend, params, Path(priors))
 
 
@@ -402,8 +406,20 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
     try:
         if cfg.workers > 1 and len(tasks) > 1:
             ctx = mp.get_context("spawn")
-            pool = ctx.Pool(min(cfg.workers, len(tasks)), initializer=_init_worker,
-                            initargs=(cfg.backend, cfg.params, str(cfg.priors)))
+            # One thread per worker for BLAS/OpenMP/llvmpipe: set in the environment the children start with
+            # (numpy reads it at import, before an initializer could), restored afterwards.
+            saved = {k: os.environ.get(k) for k in _WORKER_ENV}
+            for k, v in _WORKER_ENV.items():
+                os.environ.setdefault(k, v)
+            try:
+                pool = ctx.Pool(min(cfg.workers, len(tasks)), initializer=_init_worker,
+                                initargs=(cfg.backend, cfg.params, str(cfg.priors)))
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
             results = pool.imap(_run_task, tasks, chunksize=1)
             worker = None
         else:
