@@ -9,8 +9,10 @@ its frames are repeated (each copy re-reads and re-decodes its images) until --i
 shared/data with ivfc_tools.prior.consensus (Poisson depth 8, like build-prior).
 ``inst/s`` is the end-to-end wall rate (process start-up included). Per-stage numbers are per instance, summed
 over workers (read/render/encode in the workers, write in the main process), as CPU ms (process_time, GL driver
-threads included) and wall ms. ``cpu-bound inst/s`` = workers / (worker CPU per instance): the rate the same
-work reaches when each worker has a free core; on a shared machine the wall rate is lower by the contention.
+threads included) and wall ms. ``cpu-bound inst/s``: the rate the measured CPU work reaches when this run has
+the machine's cores to itself: min(workers / worker CPU per instance, cores / all CPU per instance, writer
+included); on a shared machine the wall rate is lower by the contention. ``mesh``: loading meshes into each
+worker's cache (once per mesh and worker, so it shrinks per instance on larger splits).
 """
 from __future__ import annotations
 
@@ -77,8 +79,8 @@ def main() -> None:
     print(f"data {data} ({len(base)} frames, {per} instances) x{r} = {n} instances; priors {priors}")
     print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"{'workers':>7} {'inst/s':>8} {'wall s':>7} {'cpu-bound inst/s':>17} | CPU ms/inst: "
-          f"{'read':>5} {'render':>6} {'encode':>6} {'write':>5} | wall ms/inst: "
-          f"{'read':>5} {'render':>6} {'encode':>6} {'write':>5}")
+          f"{'read':>5} {'mesh':>5} {'render':>6} {'encode':>6} {'write':>5} | wall ms/inst: "
+          f"{'read':>5} {'mesh':>5} {'render':>6} {'encode':>6} {'write':>5}")
     for w in [int(x) for x in args.workers.split(",")]:
         cfg = RenderConfig(dataset="real275", split=args.split, root=str(data), priors=priors,
                            out=tmp / f"out_w{w}", backend=args.backend, workers=w,
@@ -89,11 +91,13 @@ def main() -> None:
         k = max(res.samples, 1)
         tw = {s: 1e3 * v / k for s, v in res.timings.items()}
         tc = {s: 1e3 * v / k for s, v in res.cpu.items()}
-        worker_cpu = tc["read"] + tc["render"] + tc["encode"]
-        bound = 1e3 / max(worker_cpu / w, tc["write"], 1e-9)
+        worker_cpu = tc["read"] + tc["mesh"] + tc["render"] + tc["encode"]
+        # all processes share the machine's cores: workers and the writing main process together
+        bound = 1e3 / max((worker_cpu + tc["write"]) / min(w + 1, os.cpu_count()), worker_cpu / w, 1e-9)
         print(f"{w:>7} {res.samples / wall:>8.1f} {wall:>7.2f} {bound:>17.1f} | {'':12s}"
-              f"{tc['read']:>5.2f} {tc['render']:>6.2f} {tc['encode']:>6.2f} {tc['write']:>5.2f} | {'':13s}"
-              f"{tw['read']:>5.2f} {tw['render']:>6.2f} {tw['encode']:>6.2f} {tw['write']:>5.2f}")
+              f"{tc['read']:>5.2f} {tc['mesh']:>5.2f} {tc['render']:>6.2f} {tc['encode']:>6.2f} {tc['write']:>5.2f}"
+              f" | {'':13s}{tw['read']:>5.2f} {tw['mesh']:>5.2f} {tw['render']:>6.2f} {tw['encode']:>6.2f}"
+              f" {tw['write']:>5.2f}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     print(f"outputs in {tmp}")
 

@@ -36,7 +36,8 @@ from .maps import MapParams, render_instance
 from .shards import TMP_SUFFIX, ShardError, ShardWriter, encode_sample, sha256_file
 
 STATE_DIR = ".ivfc-render"
-STAGES = ("read", "render", "encode", "write")
+STAGES = ("read", "mesh", "render", "encode", "write")
+"""mesh: loading meshes into a worker's cache (once per mesh and worker); the rest per instance."""
 
 
 class RenderError(RuntimeError):
@@ -165,6 +166,13 @@ class _Clock:
         self.wall[self._stage] += time.perf_counter() - self._w
         self.cpu[self._stage] += time.process_time() - self._c
 
+    def move(self, src: str, dst: str, wall: float, cpu: float) -> None:
+        """Book time measured inside stage ``src`` (running or not) to ``dst`` instead."""
+        self.wall[src] -= wall
+        self.wall[dst] += wall
+        self.cpu[src] -= cpu
+        self.cpu[dst] += cpu
+
     def totals(self) -> dict:
         return {"wall": dict(self.wall), "cpu": dict(self.cpu)}
 
@@ -182,6 +190,7 @@ class Worker:
         self.priors = Path(priors)
         self.backend = make_backend(backend, params.map_size, params.map_size)
         self.bad: dict[str, str] = {}
+        self.mesh_time = [0.0, 0.0]  # wall, CPU seconds spent loading meshes (moved to the "mesh" stage)
 
     def _mesh(self, key: str, load) -> str | None:
         """Cache key if the mesh is (now) cached; None if it cannot be loaded (reason in self.bad)."""
@@ -189,11 +198,15 @@ class Worker:
             return key
         if key in self.bad:
             return None
+        w, c = time.perf_counter(), time.process_time()
         try:
             self.backend.add_mesh(key, load())
         except (ValueError, OSError, RenderError) as e:
             self.bad[key] = str(e)
             return None
+        finally:
+            self.mesh_time[0] += time.perf_counter() - w
+            self.mesh_time[1] += time.process_time() - c
         return key
 
     def model_key(self, inst: Instance) -> tuple[str | None, str | None]:
@@ -239,8 +252,10 @@ class Worker:
         for i, inst in items:
             key = cv.sample_key(frame.frame, inst.index)
             tm.start("render")
+            before = list(self.mesh_time)
             mkey, reason = self.model_key(inst)
             ckey, creason = self.consensus_key(inst.category)
+            tm.move("render", "mesh", self.mesh_time[0] - before[0], self.mesh_time[1] - before[1])
             reason = reason or creason
             if reason is None:
                 try:
