@@ -61,9 +61,15 @@ class RaycastBackend:
         depth = np.zeros(h * w, dtype=np.float32)
         mask = np.zeros(h * w, dtype=bool)
         if len(idx):
+            # Each ray starts where it enters the bounding sphere (not at the camera, |p| ~ |t|/s away): open3d
+            # intersects in float32, so a nearby origin keeps hits on their pixel's ray to ~1e-5 px.
+            dt, dd = rays.dt.reshape(-1)[idx], rays.dd.reshape(-1)[idx]
+            disc = np.maximum(dt * dt - dd * (rays.tt - (radius * s) ** 2), 0.0)
+            lam0 = np.maximum((dt - np.sqrt(disc)) / dd, 0.0)[:, None]
+            D = rays.dirs(idx) @ (R / s)  # row-wise R^T d / s
             cast = np.empty((len(idx), 6), dtype=np.float32)
-            cast[:, :3] = -(R.T @ t) / s
-            cast[:, 3:] = rays.dirs(idx) @ (R / s)  # row-wise R^T d / s
+            cast[:, :3] = lam0 * D - (R.T @ t) / s
+            cast[:, 3:] = D
             ans = scene.cast_rays(self._o3d.core.Tensor.from_numpy(cast))
             hit = np.isfinite(ans["t_hit"].numpy())
             sel = idx[hit]
