@@ -64,6 +64,12 @@ def recentre_to_nocs(points: np.ndarray) -> np.ndarray:
     return (points - (lo + hi) / 2) / np.linalg.norm(hi - lo)
 
 
+def import_spd_priors(spd: dict, categories, mug_frame: str = "nocs") -> dict[str, np.ndarray]:
+    """SPD priors {category: (n, 3)} -> the priors used: ``mug_frame`` nocs re-centres the mug to the NOCS
+    bbox frame (:func:`recentre_to_nocs`), spd keeps SPD's mug_meta frame; other categories unchanged."""
+    return {c: recentre_to_nocs(spd[c]) if (c == "mug" and mug_frame == "nocs") else spd[c] for c in categories}
+
+
 def _versions() -> dict:
     import importlib.metadata as md
     import platform
@@ -137,7 +143,8 @@ def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: di
 def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
                  spd_file=None, n_points: int = 1024, poisson_depth: int = 8, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
-                 ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32) -> dict:
+                 ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
+                 ae_width: float = 1.0) -> dict:
     """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written)."""
     if method not in METHODS:
         raise BuildError(f"--method: unknown {method!r} (expected {', '.join(METHODS)})")
@@ -180,8 +187,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
     if method == "import-spd":
         spd = load_spd_file(spd_file, n_points)
         inputs["spd_file"] = {"path": str(spd_file), "sha256": file_sha256(spd_file)}
-        for c in categories:
-            priors[c] = recentre_to_nocs(spd[c]) if (c == "mug" and mug_frame == "nocs") else spd[c]
+        priors.update(import_spd_priors(spd, categories, mug_frame))
     elif method == "chamfer-mean":
         for c in tqdm([c for c in categories if len(clouds[c].used)], desc="chamfer-mean", disable=not progress,
                       unit="category"):
@@ -201,7 +207,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
             bar.set_postfix(loss=f"{loss:.4f}")
 
         model, losses = spd_ae.train_ae(dense, targets, epochs=epochs, batch=ae_batch, lr=ae_lr, seed=seed,
-                                        progress=tick, n_in=ae_n_in)
+                                        progress=tick, n_in=ae_n_in, emb_dim=ae_emb, width=ae_width)
         bar.close()
         for c in cats:
             priors[c] = spd_ae.category_prior(model, clouds[c].dense, n_in=ae_n_in)
@@ -227,7 +233,8 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         "method": method,
         "params": {"layout": layout, "categories": list(categories), "points": n_points,
                    "poisson_depth": poisson_depth, "recon": recon, "epochs": epochs, "seed": seed,
-                   "mug_frame": mug_frame, **({"ae_n_in": ae_n_in, "ae_lr": ae_lr, "ae_batch": ae_batch}
+                   "mug_frame": mug_frame, **({"ae_n_in": ae_n_in, "ae_lr": ae_lr, "ae_batch": ae_batch,
+                                               "ae_emb": ae_emb, "ae_width": ae_width}
                                               if method == "spd-ae" else {})},
         "inputs": inputs,
         "versions": _versions(),

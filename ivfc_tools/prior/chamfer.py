@@ -25,8 +25,14 @@ def mean_chamfer(prior: np.ndarray, clouds) -> float:
 
 def chamfer_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """SPD training loss: batch mean of mean squared NN distance both ways. pred (B, n, 3), target (B, m, 3)."""
-    d = torch.cdist(pred, target).pow(2)
-    return d.min(2).values.mean(1).mean() + d.min(1).values.mean(1).mean()
+    with torch.no_grad():  # nearest neighbours only; the loss (and its gradient) is recomputed exactly below
+        d2 = (pred.pow(2).sum(-1, keepdim=True) + target.pow(2).sum(-1).unsqueeze(1)
+              - 2 * torch.bmm(pred, target.transpose(1, 2)))
+        i_pt = d2.argmin(2)  # (B, n) nearest target of each predicted point
+        i_tp = d2.argmin(1)  # (B, m) nearest predicted point of each target point
+    nn_t = torch.gather(target, 1, i_pt.unsqueeze(-1).expand(-1, -1, 3))
+    nn_p = torch.gather(pred, 1, i_tp.unsqueeze(-1).expand(-1, -1, 3))
+    return (pred - nn_t).pow(2).sum(-1).mean(1).mean() + (target - nn_p).pow(2).sum(-1).mean(1).mean()
 
 
 def chamfer_mean_prior(clouds: np.ndarray, n_points: int = 1024, iters: int = 300, lr: float = 0.005,

@@ -15,16 +15,20 @@ from .chamfer import chamfer_loss
 
 
 class PointAE(nn.Module):
-    """points (B, n, 3) -> (embedding (B, emb), reconstruction (B, n_points, 3))."""
+    """points (B, n, 3) -> (embedding (B, emb), reconstruction (B, n_points, 3)).
 
-    def __init__(self, emb_dim: int = 512, n_points: int = 1024):
+    ``width`` scales every hidden layer (1.0 = SPD's sizes); smaller values train faster (tests, CPU).
+    """
+
+    def __init__(self, emb_dim: int = 512, n_points: int = 1024, width: float = 1.0):
         super().__init__()
         self.n_points = n_points
-        self.conv1 = nn.Sequential(nn.Conv1d(3, 64, 1), nn.ReLU(), nn.Conv1d(64, 128, 1), nn.ReLU())
-        self.conv2 = nn.Sequential(nn.Conv1d(256, 256, 1), nn.ReLU(), nn.Conv1d(256, 1024, 1))
-        self.fc = nn.Linear(1024, emb_dim)
-        self.decoder = nn.Sequential(nn.Linear(emb_dim, 512), nn.ReLU(), nn.Linear(512, 1024), nn.ReLU(),
-                                     nn.Linear(1024, 3 * n_points))
+        w = [max(8, int(round(c * width))) for c in (64, 128, 256, 1024, 512, 1024)]
+        self.conv1 = nn.Sequential(nn.Conv1d(3, w[0], 1), nn.ReLU(), nn.Conv1d(w[0], w[1], 1), nn.ReLU())
+        self.conv2 = nn.Sequential(nn.Conv1d(2 * w[1], w[2], 1), nn.ReLU(), nn.Conv1d(w[2], w[3], 1))
+        self.fc = nn.Linear(w[3], emb_dim)
+        self.decoder = nn.Sequential(nn.Linear(emb_dim, w[4]), nn.ReLU(), nn.Linear(w[4], w[5]), nn.ReLU(),
+                                     nn.Linear(w[5], 3 * n_points))
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         f = self.conv1(x.transpose(1, 2))
@@ -50,15 +54,16 @@ def _augment(dense: torch.Tensor, targets: torch.Tensor, gen: torch.Generator, n
 
 
 def train_ae(dense: np.ndarray, targets: np.ndarray, epochs: int = 50, batch: int = 32, lr: float = 1e-4,
-             seed: int = 0, device=None, progress=None, n_in: int = 2048) -> tuple[PointAE, list[float]]:
+             seed: int = 0, device=None, progress=None, n_in: int = 2048, emb_dim: int = 512,
+             width: float = 1.0) -> tuple[PointAE, list[float]]:
     """Train on all shapes. dense (m, 4096, 3), targets (m, n_points, 3) NOCS. Returns (model (eval), epoch losses).
 
-    ``n_in``: input points per shape (SPD: 2048). ``progress``: optional callable(epoch, loss) (e.g. a tqdm update). Deterministic on CPU for a given seed.
+    ``n_in``: input points per shape (SPD: 2048); ``emb_dim``/``width``: AE size (SPD: 512 / 1.0). ``progress``: optional callable(epoch, loss) (e.g. a tqdm update). Deterministic on CPU for a given seed.
     """
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    model = PointAE(n_points=targets.shape[1]).to(device)
+    model = PointAE(emb_dim=emb_dim, n_points=targets.shape[1], width=width).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     D = torch.as_tensor(np.asarray(dense), dtype=torch.float32)
     T = torch.as_tensor(np.asarray(targets), dtype=torch.float32)
