@@ -1,6 +1,6 @@
 """The cpu-small GIVEPose overfits 16 consistent synthetic samples: total loss falls by >= 10x.
 
-The cpu-small preset as it is (resnet-tiny, 64 px input, 32 px maps, the demo's network). Samples: sphere
+The cpu-small preset as it is (resnet-tiny, 96 px input, 24 px maps: the demo's network). Samples: sphere
 NOCS/IVFC/Ball maps ray-cast from tabletop-like poses, RGB = the NOCS map (test_train_model.make_batch). Training
 stops as soon as the mean loss of the last 5 steps is 10x below the first step's loss.
 """

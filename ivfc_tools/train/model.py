@@ -1,7 +1,7 @@
 """GIVEPose network (REFERENCE §4) and its ablation variants (paper Tab. 5) / oracle pose heads (Fig. 4).
 
   rgb crop --backbone--> F (C_out, S/32, S/32)
-  F --NOCS decoder--> NOCS map (3, M, M)                                    M = map_size (64)
+  F --NOCS decoder--> NOCS map (3, M, M)                   M = map_size (paper 64, cpu-small 24)
   NOCS map --DCAE (1x1 conv, 3 stride-2 DCNv3, GN+ReLU)--> E (enc[-1], M/8, M/8)   (NOCS map NOT detached)
   [1x1(F) resized to M/8, E] --IVFC decoder--> IVFC map (3, M, M)
   [IVFC map, coord2d] --Patch-PnP--> rot6d (allocentric), (dx, dy), z   -> SITE -> t/s -> egocentric R
@@ -92,8 +92,9 @@ class ModelConfig:
 
 PRESETS = {
     "paper": dict(backbone="convnext-base", input_size=256),
-    # ~0.2 s per training iteration at batch 16 on one CPU thread (the full architecture at reduced widths)
-    "cpu-small": dict(backbone="resnet-tiny", input_size=64, map_size=32, head_channels=16, enc_channels=(16, 16, 32),
+    # the full architecture at reduced widths for 2 CPUs: 96 px input -> 3x3 features -> 24x24 maps (the paper's
+    # 8 -> 64 decoder ratio); ~0.15 s per training iteration at batch 16 on one idle CPU thread
+    "cpu-small": dict(backbone="resnet-tiny", input_size=96, map_size=24, head_channels=16, enc_channels=(16, 16, 32),
                       fuse_channels=32, vit_dim=32, vit_depth=2, pose_channels=32, pose_fc=(128, 64),
                       size_hidden=32),
 }
