@@ -92,7 +92,7 @@ def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
     for i in range(3):
         make_shape("can", rng).mesh.export(meshes / "can" / f"c{i}.obj")
     out = tmp_path / "P"
-    build_priors(out, method="spd-ae", meshes=meshes, categories=("can",), epochs=40, progress=False,
+    build_priors(out, method="spd-ae", meshes=meshes, categories=("can",), epochs=40, progress=False, poisson_depth=6,
                  ae_n_in=256, ae_lr=1e-3, ae_batch=3, ae_emb=32, ae_width=0.125)
     ck = torch.load(out / "spd_ae.pt")
     assert ck["categories"] == ["can"] and ck["losses"][-1] < ck["losses"][0]

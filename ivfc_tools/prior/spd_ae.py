@@ -58,7 +58,8 @@ def train_ae(dense: np.ndarray, targets: np.ndarray, epochs: int = 50, batch: in
              width: float = 1.0) -> tuple[PointAE, list[float]]:
     """Train on all shapes. dense (m, 4096, 3), targets (m, n_points, 3) NOCS. Returns (model (eval), epoch losses).
 
-    ``n_in``: input points per shape (SPD: 2048); ``emb_dim``/``width``: AE size (SPD: 512 / 1.0). ``progress``: optional callable(epoch, loss) (e.g. a tqdm update). Deterministic on CPU for a given seed.
+    ``n_in``: input points per shape (SPD: 2048); ``emb_dim``/``width``: AE size (SPD: 512 / 1.0).
+    ``progress``: optional callable(epoch, loss) (e.g. a tqdm update). Deterministic on CPU for a given seed.
     """
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(seed)
