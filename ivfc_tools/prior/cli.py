@@ -28,6 +28,10 @@ from ..meshio import MeshError
               help="Poisson implementation (both screened Poisson, single-threaded, deterministic).")
 @click.option("--epochs", type=click.IntRange(1, None), default=None,
               help="spd-ae training epochs (default 100) / chamfer-mean optimization steps (default 300).")
+@click.option("--ae-lr", type=click.FloatRange(0, None, min_open=True), default=1e-4, show_default=True,
+              help="spd-ae Adam learning rate (SPD: 1e-4 on ShapeNet; ~1e-3 for a few dozen shapes).")
+@click.option("--ae-width", type=click.FloatRange(0.05, 4.0), default=1.0, show_default=True,
+              help="spd-ae hidden-layer width factor (1.0 = SPD's layer sizes; smaller trains faster on CPU).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--mug-frame", type=click.Choice(["nocs", "spd"]), default="nocs", show_default=True,
               help="Frame of an imported SPD mug prior. SPD's mug prior lives in SPD's re-centred mug frame "
@@ -35,8 +39,8 @@ from ..meshio import MeshError
                    "at 0, diagonal 1, like every NOCS model, so IVFC maps share the NOCS mug pose); spd: keep it "
                    "as SPD ships it (pair it with mug_meta-transformed poses). import-spd only.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
-def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_depth, recon, epochs, seed,
-                mug_frame, out):
+def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_depth, recon, epochs, ae_lr,
+                ae_width, seed, mug_frame, out):
     """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
@@ -48,7 +52,7 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
     try:
         manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=cats,
                                 spd_file=spd_file, n_points=n_points, poisson_depth=poisson_depth, recon=recon,
-                                epochs=epochs, seed=seed, mug_frame=mug_frame)
+                                epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width)
     except (BuildError, MeshError, OSError) as e:
         raise click.ClickException(" ".join(str(e).split())) from None
     if not manifest["categories"]:
