@@ -6,7 +6,7 @@ each --workers value, on ivfc synth data at the render defaults (map 128, rgb 25
 --data: an ``ivfc synth`` output (made with ``--scale tiny --layouts real275`` into a temp dir if omitted);
 its frames are repeated (each copy re-reads and re-decodes its images) until --instances instances.
 --priors: an ``ivfc build-prior`` output; if omitted, consensus meshes are built from the SPD priors in
-shared/data with ivfc_tools.prior.consensus (Poisson depth 8, like build-prior).
+ivfc_tools/data (SPD's priors) with ivfc_tools.prior.consensus (Poisson depth 8, like build-prior).
 ``inst/s`` is the end-to-end wall rate (process start-up included). Per-stage numbers are per instance, summed
 over workers (read/render/encode in the workers, write in the main process), as CPU ms (process_time, GL driver
 threads included) and wall ms. ``cpu-bound inst/s``: the rate the measured CPU work reaches when this run has
@@ -27,7 +27,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-SPD = Path("/work/shared/data/spd_mean_points_emb.npy")
+from ivfc_tools.data import SPD_MEAN_POINTS as SPD  # noqa: E402
 
 
 def make_priors(out: Path) -> Path:

@@ -1,6 +1,7 @@
 """``ivfc demo``: the whole pipeline on synthetic data, as the README's commands, in one process.
 
-synth (REAL275 + CAMERA25 layouts) -> build-prior (on the synthetic CAMERA train meshes) -> render REAL275 train,
+synth (REAL275 + CAMERA25 layouts) -> build-prior (SPD's released priors, shipped in ivfc_tools/data, as GIVEPose
+uses them) -> render REAL275 train,
 CAMERA25 train and REAL275 test -> train (cpu-small) -> eval (trained and untrained rows).
 
 Each step is exactly an ``ivfc`` command line (printed as it runs) and marks itself done in ``OUT/.done/``; a
@@ -15,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import click
+
+from .data import SPD_MEAN_POINTS
 
 DEMO_MAP_SIZE = 64
 """The demo renders 64x64 maps and 128x128 RGB crops: the cpu-small network reads 64x64 maps anyway, and the
@@ -33,14 +36,13 @@ class Step:
         return out / ".done" / self.name
 
 
-def plan(out: Path, scale: str, seed: int, iters: int | None, prior_epochs: int) -> list[Step]:
+def plan(out: Path, scale: str, seed: int, iters: int | None) -> list[Step]:
     """The demo's ivfc command lines, in pipeline order."""
     data, priors, shards, run, ev = out / "data", out / "priors", out / "shards", out / "run", out / "eval"
     steps = [
         Step("synth", ["synth", "--out", str(data), "--scale", scale, "--seed", str(seed),
                        "--layouts", "real275,camera25"], data),
-        Step("build-prior", ["build-prior", "--meshes", str(data / "obj_models"), "--layout", "nocs-camera",
-                             "--method", "chamfer-mean", "--epochs", str(prior_epochs), "--seed", str(seed),
+        Step("build-prior", ["build-prior", "--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS),
                              "--out", str(priors)], priors),
     ]
     for dataset, split in (("real275", "train"), ("camera25", "train"), ("real275", "test")):
@@ -97,10 +99,8 @@ def run_steps(out: Path, steps: list[Step], echo=click.echo) -> dict[str, float]
               help="Size of the synthetic dataset (tiny: a smoke run in about a minute).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--iters", type=click.IntRange(1), default=None, help="Training iterations (default: the preset's).")
-@click.option("--prior-epochs", type=click.IntRange(1), default=200, show_default=True,
-              help="chamfer-mean optimization steps of build-prior.")
 @click.option("--fresh", is_flag=True, help="Delete --out first and start over.")
-def demo(out: Path, scale: str, seed: int, iters: int | None, prior_epochs: int, fresh: bool) -> None:
+def demo(out: Path, scale: str, seed: int, iters: int | None, fresh: bool) -> None:
     """Run the whole pipeline on synthetic data: synth -> build-prior -> render -> train -> eval.
 
     Re-running continues where an interrupted demo stopped."""
@@ -109,7 +109,7 @@ def demo(out: Path, scale: str, seed: int, iters: int | None, prior_epochs: int,
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    steps = plan(out, scale, seed, iters, prior_epochs)
+    steps = plan(out, scale, seed, iters)
     times = run_steps(out, steps)
     total = time.time() - t0
     ev = out / "eval"

@@ -9,6 +9,7 @@ import torch
 import trimesh
 from click.testing import CliRunner
 
+from ivfc_tools.data import SPD_MEAN_POINTS
 from ivfc_tools.meshio import nocs_points
 from ivfc_tools.prior import store
 from ivfc_tools.prior.build import build_priors
@@ -17,7 +18,7 @@ from ivfc_tools.prior.cli import build_prior
 from ivfc_tools.prior.consensus import is_manifold
 
 torch.set_num_threads(1)
-SPD = "/work/shared/data/spd_mean_points_emb.npy"
+SPD = str(SPD_MEAN_POINTS)
 CATS = ("bottle", "mug")
 
 
