@@ -146,3 +146,29 @@ def test_oracle_experiment_writes_table_and_plot(data, tmp_path):
     assert "GT ball" in (tmp_path / "o" / "oracle.md").read_text()
     assert (tmp_path / "o" / "oracle.png").read_bytes()[:4] == b"\x89PNG"
     assert T.load_checkpoint(tmp_path / "o" / "ball")["config"]["model"]["oracle"] == "ball"
+
+
+def test_instance_accuracy_counts_every_instance():
+    """GT as prediction: 100 everywhere; a 7 deg rotation about x: 5 deg metrics 0, 10 deg 100; a t/s offset of
+    0.3 d: 0.2d 0, 0.5d 100; symmetric (can) rows ignore rotations about y."""
+    from ivfc_tools.train.evaluate import instance_accuracy
+
+    def rx(deg):
+        a = np.radians(deg)
+        return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+    def ry(deg):
+        a = np.radians(deg)
+        return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+    R0, t, s = rx(30.0), np.array([0.1, -0.05, 0.8]), 0.2
+    meta = {"R": R0.tolist(), "t": t.tolist(), "s": s, "category": "camera"}
+    gt = [(meta, R0, t / s, None)] * 3
+    acc = instance_accuracy(gt)
+    assert acc["n"] == 3 and all(acc[k] == 100.0 for k in ("5deg_0.2d", "10deg_0.2d", "0.2d", "10deg"))
+    acc = instance_accuracy([(meta, R0 @ rx(7.0), t / s + np.array([0.3, 0, 0]), None)])
+    assert acc["5deg_0.2d"] == 0 and acc["10deg"] == 100 and acc["0.2d"] == 0 and acc["0.5d"] == 100
+    assert acc["10deg_0.5d"] == 100 and acc["median_deg"] == pytest.approx(7.0, abs=1e-6)
+    can = dict(meta, category="can")
+    acc = instance_accuracy([(can, R0 @ ry(90.0), t / s, None), (meta, R0 @ ry(90.0), t / s, None)])
+    assert acc["10deg"] == 50.0

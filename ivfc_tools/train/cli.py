@@ -2,6 +2,9 @@
 experiment."""
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import click
 
 from .model import ORACLES, VARIANTS
@@ -78,6 +81,11 @@ def eval_(checkpoint, shards, results_dir, out, untrained, with_untrained, batch
         raise click.ClickException(str(e)) from None
     mean = m["scale_agnostic"]["mean"]
     click.echo("  ".join(f"{k} {v:.1f}" for k, v in mean.items() if v is not None))
+    if "instance_accuracy" in m:
+        rows = json.loads((Path(out) / "instances.json").read_text())
+        for name, acc in rows.items():
+            click.echo(f"all-instance accuracy ({name}, n={acc['n']}): " + "  ".join(
+                f"{k} {v:.1f}" for k, v in acc.items() if k != "n"))
     click.echo(f"report: {out}/metrics.md, metrics.json, curves.png")
 
 

@@ -6,6 +6,12 @@ The model is scale-agnostic (it predicts R, t/s and the unit-norm size), so the 
 scale s: ``pred_RTs = [s R | s (t/s)]``. The scale-agnostic metrics are unaffected by s; the absolute metrics are
 therefore "with GT scale" (a scale oracle), not comparable to numbers that estimate metric scale.
 
+Instance accuracy. The NOCS pose APs count only prediction/GT pairs matched at 3D IoU > 0.1 (metrics.py), so a
+network whose boxes rarely overlap (e.g. one at initialization) is scored on its few best instances. Because GT
+boxes are the detections here (one prediction per GT instance), ``instance_accuracy`` also reports, over ALL test
+instances, the % with rotation error (symmetry-aware) and t/s error (units of the NOCS diagonal d) within the same
+thresholds; it is written to ``OUT/instances.json`` and returned as ``metrics['instance_accuracy']``.
+
 Output ``OUT/results/results_<frame key>.pkl`` (frame key = frame path with '/' -> '_', prefixed by
 ``<dataset>_<split>_`` when the shards mix several), ``OUT/metrics.json``, ``OUT/metrics.md``, ``OUT/curves.png``.
 """
@@ -22,7 +28,8 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from .. import conventions as cv
-from .data import ShardDataset, collate
+from .data import ShardDataset, collate, is_symmetric
+from .geometry import rotation_error_deg
 from .metrics import evaluate
 from .model import ModelConfig
 from .report import write_report
@@ -53,6 +60,31 @@ def predict(model, ds: ShardDataset, device, batch_size: int = 32, workers: int 
         ts = pred["t_over_s"].cpu().double().numpy()
         for i, meta in enumerate(batch["meta"]):
             out.append((meta, R[i], ts[i], size[i]))
+    return out
+
+
+INSTANCE_THRESHOLDS = {"5deg_0.2d": (5, 0.2), "10deg_0.2d": (10, 0.2), "10deg_0.5d": (10, 0.5), "0.2d": (None, 0.2),
+                       "0.5d": (None, 0.5), "10deg": (10, None)}
+
+
+def instance_accuracy(preds) -> dict:
+    """Predictions -> {'n': instances, key: % of ALL instances within (degrees, t/s shift in d)} (INSTANCE_THRESHOLDS)
+    plus 'median_deg' and 'median_shift_d'; rotation error about the y axis only for symmetric instances."""
+    if not preds:
+        return {"n": 0}
+    R = torch.from_numpy(np.stack([p[1] for p in preds]))
+    R_gt = torch.tensor(np.stack([np.asarray(p[0]["R"], np.float64) for p in preds]))
+    sym = torch.tensor([is_symmetric(p[0]) for p in preds])
+    deg = rotation_error_deg(R, R_gt, sym).numpy()
+    shift = np.array([np.linalg.norm(p[2] - np.asarray(p[0]["t"], np.float64) / float(p[0]["s"])) for p in preds])
+    out = {"n": len(preds), "median_deg": float(np.median(deg)), "median_shift_d": float(np.median(shift))}
+    for k, (d, t) in INSTANCE_THRESHOLDS.items():
+        ok = np.ones(len(preds), bool)
+        if d is not None:
+            ok &= deg <= d
+        if t is not None:
+            ok &= shift <= t
+        out[k] = 100.0 * float(ok.mean())
     return out
 
 
@@ -139,6 +171,14 @@ def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_
     label = f"{mcfg.oracle + ' oracle' if mcfg.oracle else mcfg.variant} ({what})"
     metrics = evaluate_results(list(per_frame.values()), out, title=f"ivfc eval: {label}; {GT_SCALE_NOTE}",
                                rows=rows, name=what)
+    metrics["instance_accuracy"] = inst = instance_accuracy(preds)
+    if rows and "untrained" in rows and "instance_accuracy" in rows["untrained"]:
+        inst_rows = {"untrained": rows["untrained"]["instance_accuracy"], what: inst}
+    else:
+        inst_rows = {what: inst}
+    tmp = out / "instances.json.tmp"
+    tmp.write_text(json.dumps(inst_rows, indent=1) + "\n")
+    os.replace(tmp, out / "instances.json")
     tmp = out / "eval.json.tmp"
     tmp.write_text(json.dumps({"checkpoint": str(checkpoint), "shards": ds.shards, "untrained": untrained,
                                "instances": len(preds), "frames": len(per_frame), "note": GT_SCALE_NOTE},
