@@ -20,8 +20,9 @@ import click
 from .data import SPD_MEAN_POINTS
 
 DEMO_MAP_SIZE = 64
-"""The demo renders 64x64 maps and 128x128 RGB crops: the cpu-small network reads 64x64 maps anyway, and the
-smaller crops keep rendering and data loading short on 2 CPUs (the render defaults are 128 / 256)."""
+"""The demo renders 64x64 maps and 128x128 RGB crops (the render defaults are 128 / 256): the cpu-small network
+resamples them to 24x24 maps and a 96 px input inside the stored crop, and the smaller crops keep rendering and
+data loading short on 2 CPUs."""
 DEMO_RGB_SIZE = 128
 
 
