@@ -106,44 +106,16 @@ def priors_hash(priors: Path, categories) -> str:
 
 
 # --------------------------------------------------------------------------------------------- frames
-def _open_8bit(path) -> "Image.Image":
-    from PIL import Image
-
-    from .datasets.io import DatasetError
-
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
-    try:
-        im = Image.open(path)
-        im.load()
-    except (OSError, SyntaxError, ValueError) as e:  # truncated / not an image / bad chunk
-        raise DatasetError(path, f"unreadable image ({e})") from None
-    return im
-
-
 def read_frame_images(frame: Frame):
-    """What rendering needs of a frame, decoded once: (colour as an RGB PIL image, mask ids (H, W) ints).
+    """What rendering needs of a frame, decoded once: (colour as an RGB PIL image, mask ids (H, W) int32).
 
-    Same results and errors as datasets.io.read_color / read_mask (DatasetError naming the file), minus their
-    copies: the colour stays a PIL image for the crop resampler, the mask keeps only its R channel (the ids,
-    conventions.decode_mask; 'binary' masks give 1 / MASK_BACKGROUND). Depth is not read.
+    Read with the dataset readers' own functions (datasets.io; DatasetError naming the file); the colour stays a
+    PIL image for the crop resampler. Depth is not read.
     """
-    from .datasets.io import DatasetError
+    from .datasets.io import DatasetError, read_color_pil, read_mask
 
-    im = _open_8bit(frame.color_path)
-    if im.mode not in ("RGB", "RGBA", "RGBX", "L", "LA", "P"):
-        raise DatasetError(frame.color_path, f"colour image has mode {im.mode}, expected 8-bit RGB or grey")
-    color = im if im.mode == "RGB" else im.convert("RGB")
-    kind = getattr(frame, "mask_kind", "ids")
-    mk = _open_8bit(frame.mask_path)
-    if mk.mode == "P":
-        mk = mk.convert("RGB")
-    ids = np.asarray(mk.getchannel(0) if len(mk.getbands()) > 1 else mk)
-    if kind == "binary":
-        ids = np.where(ids > 127, 1, cv.MASK_BACKGROUND).astype(np.uint8)
-    elif kind != "ids":
-        raise ValueError(f"unknown mask kind {kind!r}")
+    color = read_color_pil(frame.color_path)
+    ids = read_mask(frame.mask_path, getattr(frame, "mask_kind", "ids"))
     if ids.shape != (color.height, color.width):
         raise DatasetError(frame.mask_path, f"mask {ids.shape} and colour {(color.height, color.width)} differ "
                            "in size")

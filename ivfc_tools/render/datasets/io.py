@@ -28,19 +28,29 @@ class DatasetError(ValueError):
         super().__init__(f"{self.path}: {self.problem}")
 
 
-def _open_image(path) -> np.ndarray:
+def open_image(path) -> Image.Image:
+    """Open and fully decode an image file (PIL); DatasetError naming the file if missing or unreadable."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing file")
     try:
-        with Image.open(path) as im:
-            im.load()
-            if im.mode == "P":
-                im = im.convert("RGB")
-            arr = np.asarray(im)
+        im = Image.open(path)
+        im.load()
     except (OSError, SyntaxError, ValueError) as e:  # PIL: truncated / not an image / bad chunk
         raise DatasetError(path, f"unreadable image ({e})") from None
-    return arr
+    return im.convert("RGB") if im.mode == "P" else im
+
+
+def _open_image(path) -> np.ndarray:
+    return np.asarray(open_image(path))
+
+
+def read_color_pil(path) -> Image.Image:
+    """Colour image as an RGB PIL image (for resamplers that take one; same checks as :func:`read_color`)."""
+    im = open_image(path)
+    if im.mode not in ("RGB", "RGBA", "RGBX", "L", "LA"):
+        raise DatasetError(path, f"colour image has mode {im.mode}, expected 8-bit RGB or grey")
+    return im if im.mode == "RGB" else im.convert("RGB")
 
 
 def read_color(path) -> np.ndarray:
