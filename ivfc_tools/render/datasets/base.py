@@ -5,6 +5,7 @@ All readers (REAL275, CAMERA25, Wild6D; synth data uses them too, being written 
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -106,7 +107,7 @@ class Skip(tuple):
         return (Skip, (self[0], self[1], self.kind))
 
 
-class Dataset:
+class Dataset(ABC):
     """A split of a dataset: frame listing (no image loading) and iteration over loaded :class:`Frame` s.
 
     Subclasses implement ``_list()`` (sorted frame names) and ``_load(name)`` (one Frame; raise
@@ -170,8 +171,10 @@ class Dataset:
             if fr is not None:
                 yield fr
 
-    def _list(self):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _list(self):
+        """Frame names of the split, in a deterministic order."""
 
-    def _load(self, name: str) -> Frame | None:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _load(self, name: str) -> Frame | None:
+        """One frame by name (None if dropped by a filter); raises io.DatasetError for a broken one."""
