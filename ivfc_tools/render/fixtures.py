@@ -15,18 +15,15 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from .. import conventions as cv
+from ..meshio import normalize_to_nocs
 from .datasets.base import Frame, Instance
 
 FIXTURE_CATEGORIES = ("bowl", "can", "mug")
 
 
 def nocs_normalize(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Centre at the bbox centre, bbox diagonal -> 1 (NOCS frame)."""
-    lo, hi = mesh.bounds
-    mesh = mesh.copy()
-    mesh.apply_translation(-(lo + hi) / 2)
-    mesh.apply_scale(1.0 / np.linalg.norm(hi - lo))
-    return mesh
+    """Centre at the bbox centre, bbox diagonal -> 1 (NOCS frame): meshio.normalize_to_nocs's mesh."""
+    return normalize_to_nocs(mesh)[0]
 
 
 def fixture_models() -> dict[str, trimesh.Trimesh]:
