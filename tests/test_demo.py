@@ -1,0 +1,47 @@
+"""`ivfc demo` end to end at tiny scale: every stage runs as its command line, the outputs fit together, and a
+re-run skips the finished steps."""
+import json
+import pickle
+
+from click.testing import CliRunner
+
+from ivfc_tools import conventions as cv
+from ivfc_tools.cli import main
+from ivfc_tools.render.datasets import open_dataset
+
+
+def test_demo_tiny_runs_every_stage_and_resumes(tmp_path):
+    out = tmp_path / "demo"
+    res = CliRunner().invoke(main, ["demo", "--out", str(out), "--scale", "tiny", "--iters", "20"])
+    assert res.exit_code == 0, res.output
+    steps = ["synth", "build-prior", "render-real275-train", "render-camera25-train", "render-real275-test",
+             "train", "eval"]
+    assert sorted(p.name for p in (out / ".done").iterdir()) == sorted(steps)
+
+    # every annotated test instance became one sample, and every test frame one NOCS results pkl
+    ds = open_dataset("real275", out / "data", "test")
+    frames = list(ds.frames())
+    n_inst = sum(len(f.instances) for f in frames)
+    manifest = json.loads((out / "shards" / "real275-test" / "manifest.json").read_text())
+    assert manifest["totals"]["samples"] == n_inst > 0
+    pkls = sorted((out / "eval" / "results").glob("*.pkl"))
+    assert len(pkls) == len(frames)
+    with open(pkls[0], "rb") as f:
+        r = pickle.load(f)
+    assert r["pred_RTs"].shape == r["gt_RTs"].shape and set(r["gt_class_ids"]) <= set(cv.CLASS_IDS.values())
+
+    # both rows of the table, every scale-agnostic key, values are percentages
+    m = json.loads((out / "eval" / "metrics.json").read_text())
+    assert "untrained" in m["rows"]
+    for row in (m["scale_agnostic"]["mean"], m["rows"]["untrained"]["scale_agnostic"]):
+        assert {"NIoU25", "NIoU50", "10deg_0.5d", "0.2d", "0.5d", "10deg"} <= set(row)
+        assert all(0.0 <= v <= 100.0 for v in row.values())
+    assert "| untrained |" in res.output
+
+    # the training log shows the loss falling on this tiny run
+    log = [json.loads(line) for line in (out / "run" / "log.jsonl").read_text().splitlines() if line.strip()]
+    assert log and log[-1]["total"] < log[0]["total"]
+
+    again = CliRunner().invoke(main, ["demo", "--out", str(out), "--scale", "tiny", "--iters", "20"])
+    assert again.exit_code == 0, again.output
+    assert again.output.count("done already") == len(steps)
