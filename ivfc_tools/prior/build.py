@@ -29,7 +29,7 @@ from . import chamfer, consensus, loading, report
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
 MUG_FRAMES = ("nocs", "spd")
-SPD_ORDER = ("bottle", "bowl", "camera", "can", "laptop", "mug")
+SPD_ORDER = CATEGORIES  # mean_points_emb.npy rows follow the NOCS class-id order
 DEFAULT_EPOCHS = {"spd-ae": 100, "chamfer-mean": 300}
 
 
