@@ -13,6 +13,8 @@ Frames and units
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 # --------------------------------------------------------------------------------------------- categories
@@ -209,14 +211,24 @@ def sample_key(frame: str, index: int) -> str:
 
 # --------------------------------------------------------------------------------------------- pixels and rays
 def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Camera-frame ray directions (h, w, 3) with z = 1 through pixel centres (u + 0.5, v + 0.5)."""
-    K = np.asarray(K, dtype=np.float64)
+    """Camera-frame ray directions (h, w, 3) float64 with z = 1 through pixel centres (u + 0.5, v + 0.5).
+
+    Cached per (K, size) (every crop and frame camera repeats); the array is read-only.
+    """
+    return _pixel_rays(np.asarray(K, dtype=np.float64).tobytes(), int(width), int(height))
+
+
+@functools.lru_cache(maxsize=64)
+def _pixel_rays(K_bytes: bytes, width: int, height: int) -> np.ndarray:
+    K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
     u = np.arange(width) + 0.5
     v = np.arange(height) + 0.5
     uu, vv = np.meshgrid(u, v)
     x = (uu - K[0, 2] - K[0, 1] * (vv - K[1, 2]) / K[1, 1]) / K[0, 0]
     y = (vv - K[1, 2]) / K[1, 1]
-    return np.stack([x, y, np.ones_like(x)], axis=-1)
+    rays = np.stack([x, y, np.ones_like(x)], axis=-1)
+    rays.flags.writeable = False
+    return rays
 
 
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -358,19 +358,6 @@ def ensure_models(renderer: Renderer, models) -> None:
             renderer.add_mesh(m.key, render_mesh(m, renderer.pr))
 
 
-_RAYS: dict = {}
-
-
-def _rays(K: np.ndarray, w: int, h: int) -> np.ndarray:
-    """Cached conventions.pixel_rays (h, w, 3) for one intrinsics/size."""
-    key = (tuple(np.round(np.asarray(K, float).ravel(), 9)), w, h)
-    if key not in _RAYS:
-        if len(_RAYS) > 64:
-            _RAYS.clear()
-        _RAYS[key] = cv.pixel_rays(K, w, h).astype(np.float32)
-    return _RAYS[key]
-
-
 def _ids_depth(renderer: Renderer, posed: list[Posed], bg_posed: Posed, K: np.ndarray):
     """Nearest-surface depth (h, w) float32 m (0 = none) and ids (h, w) int32: index into ``posed``,
     -2 = room/table, -1 = nothing (one single-sampled segmentation pass)."""
@@ -397,7 +384,7 @@ def render_frame(renderer: Renderer, placed: list[Placed], bg: Background, light
         keep = [p for p, sm in zip(keep, small) if not sm]
     room = ids == -2
     ids[room] = -1
-    rays = _rays(K, w, h)
+    rays = cv.pixel_rays(K, w, h).astype(np.float32)
     coords = np.zeros((h, w, 3), np.float32)
     for i, o in enumerate(posed):
         sel = ids == i

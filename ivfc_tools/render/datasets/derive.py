@@ -121,19 +121,6 @@ def align_similarity(p: np.ndarray, X: np.ndarray, *, threshold_m: float = 0.01,
     return Alignment(s=s, R=R, t=t, inliers=inl, rms_m=rms)
 
 
-_RAYS: dict[tuple, np.ndarray] = {}
-
-
-def _rays(K, width: int, height: int) -> np.ndarray:
-    """conventions.pixel_rays, cached per (K, size): (h, w, 3)."""
-    key = (np.asarray(K, np.float64).tobytes(), int(width), int(height))
-    if key not in _RAYS:
-        if len(_RAYS) > 8:
-            _RAYS.clear()
-        _RAYS[key] = cv.pixel_rays(K, width, height)
-    return _RAYS[key]
-
-
 def instance_points(coord: np.ndarray, depth_mm: np.ndarray, ids: np.ndarray, instance_id: int,
                     K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """NOCS points p (n, 3) and camera points X (n, 3) metres at the instance's pixels with depth > 0.
@@ -145,7 +132,7 @@ def instance_points(coord: np.ndarray, depth_mm: np.ndarray, ids: np.ndarray, in
     bg = np.all(np.abs(coord - np.array([-0.5, -0.5, 0.5], np.float32)) < 1e-6, axis=-1)
     sel &= ~bg
     vs, us = np.nonzero(sel)
-    rays = _rays(K, coord.shape[1], coord.shape[0])[vs, us]
+    rays = cv.pixel_rays(K, coord.shape[1], coord.shape[0])[vs, us]
     X = rays * (depth_mm[vs, us].astype(np.float64) * 0.001)[:, None]
     return coord[vs, us].astype(np.float64), X
 
