@@ -106,15 +106,22 @@ def test_png_rgb_encoder_round_trips_through_pillow():
         np.testing.assert_array_equal(back, img)
 
 
-def test_writer_without_libdeflate_is_read_the_same(monkeypatch):
-    """The zlib fallback writes other compressed bytes but the same pixels; odd sizes give a short last block."""
-    from ivfc_tools.render import deflate
+def test_writer_without_zlib_ng_or_libdeflate_is_read_the_same(monkeypatch):
+    """The fallbacks (libdeflate, then Python's zlib) write other compressed bytes but the same pixels; odd sizes
+    give a short last block."""
+    from ivfc_tools.render import deflate, exr
 
     ch = _channels(h=37, w=29, seed=3)
-    with_lib = write_exr(None, ch, META)
+    outs = [write_exr(None, ch, META)]
+    monkeypatch.setattr(exr, "_ZERO_BLOCKS", {})
+    monkeypatch.setattr(deflate, "_ZNG", None)
+    outs.append(write_exr(None, ch, META))
+    monkeypatch.setattr(exr, "_ZERO_BLOCKS", {})
     monkeypatch.setattr(deflate, "_LIB", None)
-    without = write_exr(None, ch, META)
-    for data in (with_lib, without):
+    outs.append(write_exr(None, ch, META))
+    assert "zlib-ng" not in deflate.implementation() and "libdeflate" not in deflate.implementation()
+    assert len(set(outs)) == 3  # three compressors really ran
+    for data in outs:
         out, meta = read_exr(data)
         assert meta == META
         for k, v in ch.items():

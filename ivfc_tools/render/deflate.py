@@ -1,9 +1,15 @@
-"""zlib-format (RFC 1950) compression for the EXR and PNG writers, via libdeflate when the system has it.
+"""zlib-format (RFC 1950) compression for the EXR and PNG writers: the fastest compressor for each kind of data.
 
-libdeflate (``libdeflate.so.0``, loaded with ctypes; Debian/Ubuntu package ``libdeflate0``, also what OpenEXR
-itself uses) compresses these maps 2.5-3x faster than Python's zlib at level 1 and a little smaller. Without it,
-Python's zlib is used: the output is a valid zlib stream either way (any inflater reads it), but the compressed
-bytes differ, so a render's shard sha256 is reproducible only with the same :data:`IMPLEMENTATION`.
+* :func:`compress` (PNG rows): libdeflate (``libdeflate.so.0``, loaded with ctypes; Debian/Ubuntu package
+  ``libdeflate0``, also what OpenEXR itself uses), 2.5-3x faster than Python's zlib at level 1 and a little
+  smaller; Python's zlib if the system lacks it.
+* :func:`compress_maps` (EXR blocks of float maps): zlib-ng (the ``zlib-ng`` wheel) level 1 with the RLE
+  strategy (matches are runs: the maps' background and the masks): 1.6x faster than libdeflate level 1 on the
+  sample EXRs at the same size (1.8 vs 2.9 ms a sample, 146 kB); on PNG rows it is slower and zlib-ng's
+  default level 1 50% larger, hence the split. Falls back to :func:`compress` without the wheel.
+
+The output is a valid zlib stream either way (any inflater reads it), but the compressed bytes depend on the
+compressor, so a render's shard sha256 is reproducible only with the same :func:`implementation`.
 """
 from __future__ import annotations
 
@@ -39,10 +45,36 @@ def _load_libdeflate():
     return None
 
 
+def _load_zlib_ng():
+    if os.environ.get("IVFC_NO_ZLIB_NG"):
+        return None
+    try:
+        from zlib_ng import zlib_ng
+    except ImportError:
+        return None
+    return zlib_ng
+
+
 _LIB = _load_libdeflate()
+_ZNG = _load_zlib_ng()
 _COMPRESSORS: dict[int, int] = {}
-IMPLEMENTATION = "libdeflate" if _LIB is not None else f"zlib {zlib.ZLIB_RUNTIME_VERSION}"
-"""Which compressor this process uses (recorded in the render manifest)."""
+
+
+def implementation() -> str:
+    """Which compressors this process uses (recorded in the render manifest: the bytes depend on them)."""
+    png = "libdeflate" if _LIB is not None else f"zlib {zlib.ZLIB_RUNTIME_VERSION}"
+    exr = f"zlib-ng {_ZNG.ZLIBNG_VERSION} rle" if _ZNG is not None else png
+    return f"exr: {exr} level {LEVEL}; png: {png} level {LEVEL}"
+
+
+def compress_maps(data, level: int = LEVEL) -> bytes:
+    """zlib stream of an EXR block (bytes or a C-contiguous array): zlib-ng when installed, else :func:`compress`."""
+    if _ZNG is None:
+        return compress(data, level)
+    if isinstance(data, np.ndarray) and not data.flags.c_contiguous:
+        data = np.ascontiguousarray(data)
+    c = _ZNG.compressobj(level, _ZNG.DEFLATED, 15, 8, _ZNG.Z_RLE)
+    return c.compress(data) + c.flush()
 
 
 def compress(data, level: int = LEVEL) -> bytes:

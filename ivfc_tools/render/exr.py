@@ -24,7 +24,7 @@ import numpy as np
 import OpenEXR
 
 from .. import conventions as cv
-from .deflate import compress
+from .deflate import compress_maps
 
 HALF_EXACT_PREFIXES = ("mask.",)
 """Channels stored as half always (their values 0/1 are exact in half)."""
@@ -71,44 +71,45 @@ def _header(names: list[str], dtypes: dict, w: int, h: int, meta_json: str) -> b
     ]) + b"\0"
 
 
+def _predict(raw: np.ndarray) -> np.ndarray:
+    """OpenEXR's ZIP preprocessing of one block's bytes (n,) uint8: split even/odd bytes, delta (+128 mod 256)."""
+    n = raw.size  # even: every line holds whole 2- or 4-byte values
+    u = raw.view("<u2")  # even byte = low byte, odd byte = high byte
+    t = np.empty_like(raw)
+    np.copyto(t[:n // 2], u, casting="unsafe")  # uint16 -> uint8 keeps the low byte
+    np.right_shift(u, 8, out=t[n // 2:], casting="unsafe")
+    p = np.empty_like(t)
+    p[0] = t[0]
+    np.subtract(t[1:], t[:-1], out=p[1:])
+    p[1:] += 128
+    return p
+
+
 def _zip_chunks(rows: np.ndarray) -> list[bytes]:
-    """OpenEXR ZIP blocks of a (h, bytes per line) uint8 table, 16 lines each: bytes split even/odd, delta
-    predictor (+128 mod 256), zlib; a block is stored raw if that is not smaller."""
-    h, nb = rows.shape
+    """OpenEXR ZIP blocks of a (h, bytes per line) uint8 table, 16 lines each: :func:`_predict`, zlib; a block
+    is stored raw if that is not smaller. All-zero blocks (the bands above and below an object) are the same
+    bytes every time: compressed once per size and process."""
     out = []
-    for y in range(0, h, _ZIP_LINES * 8):  # up to 8 blocks of equal size at once
-        part = rows[y:y + _ZIP_LINES * 8]
-        k = len(part) // _ZIP_LINES
-        groups = [part[:k * _ZIP_LINES].reshape(k, -1)] if k else []
-        if len(part) % _ZIP_LINES:
-            groups.append(part[k * _ZIP_LINES:].reshape(1, -1))
-        for raw in groups:
-            n = raw.shape[1]  # even: every line holds whole 2- or 4-byte values
-            u = raw.view("<u2")  # (k, n / 2): even byte = low byte, odd byte = high byte
-            t = np.empty_like(raw)
-            np.copyto(t[:, :n // 2], u, casting="unsafe")  # uint16 -> uint8 keeps the low byte
-            np.right_shift(u, 8, out=t[:, n // 2:], casting="unsafe")
-            p = np.empty_like(t)
-            p[:, 0] = t[:, 0]
-            np.subtract(t[:, 1:], t[:, :-1], out=p[:, 1:])
-            p[:, 1:] += 128
-            for r, b in zip(raw, p):
-                if not r.any():  # an empty band (common: above/below the object); same bytes, compressed once
-                    z = _ZERO_BLOCKS.get(n)
-                    if z is None:
-                        z = _ZERO_BLOCKS[n] = compress(b)
-                else:
-                    z = compress(b)
-                out.append(z if len(z) < n else r.tobytes())
+    for y in range(0, rows.shape[0], _ZIP_LINES):
+        raw = rows[y:y + _ZIP_LINES].reshape(-1)
+        n = raw.size
+        if raw.any():
+            z = compress_maps(_predict(raw))
+        else:
+            z = _ZERO_BLOCKS.get(n)
+            if z is None:
+                z = _ZERO_BLOCKS[n] = compress_maps(_predict(raw))
+        out.append(z if len(z) < n else raw.tobytes())
     return out
 
 
-def encode_exr(channels: dict[str, np.ndarray], meta: dict, half: bool = False) -> bytes:
-    """Channels name -> (h, w) array (any real dtype, all the same shape) + JSON-able meta -> EXR bytes.
+def encode_exr(channels: dict[str, np.ndarray], meta: dict | str, half: bool = False) -> bytes:
+    """Channels name -> (h, w) array (any real dtype, all the same shape) + JSON-able meta (or its JSON text)
+    -> EXR bytes.
 
     A single-part scanline OpenEXR 2 file, ZIP compression (16-line chunks), written directly (header, offset
-    table, chunks) with :mod:`.deflate` at level 1: the OpenEXR binding's writer spends ~3x longer on the same
-    maps. Read back by the OpenEXR library and the apt ``exrheader`` (tested).
+    table, chunks) with :func:`.deflate.compress_maps` (zlib-ng level 1, RLE): the OpenEXR binding's writer spends
+    ~3x longer on the same maps. Read back by the OpenEXR library and the apt ``exrheader`` (tested).
     """
     if not channels:
         raise ExrError("<exr>: no channels to write")
@@ -135,7 +136,8 @@ def encode_exr(channels: dict[str, np.ndarray], meta: dict, half: bool = False) 
     for n, nb in zip(names, widths):
         rows[:, col:col + nb].view(dtypes[n])[:] = arrays[n]
         col += nb
-    header = _header(names, dtypes, w, h, json.dumps(meta, sort_keys=True, separators=(",", ":")))
+    meta_json = meta if isinstance(meta, str) else json.dumps(meta, sort_keys=True, separators=(",", ":"))
+    header = _header(names, dtypes, w, h, meta_json)
     chunks = [struct.pack("<ii", i * _ZIP_LINES, len(d)) + d for i, d in enumerate(_zip_chunks(rows))]
     pos = 8 + len(header) + 8 * len(chunks)
     offsets = []
@@ -146,7 +148,7 @@ def encode_exr(channels: dict[str, np.ndarray], meta: dict, half: bool = False) 
                      struct.pack(f"<{len(offsets)}Q", *offsets), *chunks])
 
 
-def write_exr(path: str | os.PathLike | None, channels: dict[str, np.ndarray], meta: dict,
+def write_exr(path: str | os.PathLike | None, channels: dict[str, np.ndarray], meta: dict | str,
               half: bool = False) -> bytes:
     """Encode (see :func:`encode_exr`) and, if ``path`` is given, write atomically (temp name + rename).
 

@@ -57,9 +57,9 @@ def encode_png_rgb(img: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
 
 def encode_sample(sample, half: bool) -> dict[str, bytes]:
     """maps.Sample -> member suffix -> bytes (``json``, ``maps.exr``, ``rgb.png``)."""
-    meta_bytes = json.dumps(sample.meta, sort_keys=True, indent=None, separators=(",", ":")).encode()
-    exr = write_exr(None, sample.channels, sample.meta, half=half)
-    return {cv.MEMBER_JSON: meta_bytes, cv.MEMBER_MAPS: exr, cv.MEMBER_RGB: encode_png_rgb(sample.rgb)}
+    meta_json = json.dumps(sample.meta, sort_keys=True, indent=None, separators=(",", ":"))
+    exr = write_exr(None, sample.channels, meta_json, half=half)  # the same JSON in the EXR header
+    return {cv.MEMBER_JSON: meta_json.encode(), cv.MEMBER_MAPS: exr, cv.MEMBER_RGB: encode_png_rgb(sample.rgb)}
 
 
 def sha256_file(path, chunk: int = 1 << 20) -> str:
