@@ -31,7 +31,7 @@ def _render_all(backend_name, frames, params=PARAMS):
     for f in frames:
         color, ids = read_color(f.color_path), read_mask(f.mask_path)
         for inst in f.instances:
-            out.append((f, inst, render_instance(be, f, inst, color, ids == inst.instance_id, params,
+            out.append((f, inst, render_instance(be, f, inst, color, ids, params,
                                                  inst.model, "c:" + inst.category)))
     be.close()
     return out
@@ -143,7 +143,7 @@ def test_no_model_gives_zero_nocs(scenes):
     inst = f.instances[0]
     be = make_backend("raycast", 32, 32)
     be.add_mesh("c", fixture_consensus()[inst.category])
-    smp = render_instance(be, f, inst, read_color(f.color_path), read_mask(f.mask_path) == inst.instance_id,
+    smp = render_instance(be, f, inst, read_color(f.color_path), read_mask(f.mask_path),
                           MapParams(map_size=32, rgb_size=32), None, "c")
     assert smp.meta["has_nocs"] is False and smp.meta["visib_fract"] is None
     assert smp.channels["mask.nocs"].sum() == 0 and np.all(smp.channels["nocs.R"] == 0)

@@ -44,12 +44,15 @@ class GLBackend:
         self.r.close()
 
 
-def make_backend(name: str, width: int, height: int):
-    """A backend of the given name rendering (height, width) grids; ValueError for an unknown name."""
+def make_backend(name: str, width: int, height: int, threads: int = 1):
+    """A backend of the given name rendering (height, width) grids; ValueError for an unknown name.
+
+    threads: CPU threads of one ray cast (raycast; 0 = all cores); GL backends render in the driver's threads.
+    """
     if name in ("egl", "osmesa"):
         return GLBackend(width, height, name)
     if name == "raycast":
         from .raycast import RaycastBackend
 
-        return RaycastBackend(width, height)
+        return RaycastBackend(width, height, nthreads=threads)
     raise ValueError(f"unknown backend {name!r} (expected one of {', '.join(BACKENDS)})")

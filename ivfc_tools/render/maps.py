@@ -92,12 +92,13 @@ def sample_meta(frame: Frame, inst: Instance, box: CropBox, params: MapParams, h
     }
 
 
-def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, visible: np.ndarray,
+def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, ids: np.ndarray,
                     params: MapParams, model_key: str | None, consensus_key: str) -> Sample:
     """Render one instance.
 
     backend   : a backends.py backend sized (map_size, map_size) holding ``model_key`` and ``consensus_key``
-    color     : (H, W, 3) uint8 source frame or its RGB PIL image; visible : (H, W) bool, the instance's dataset mask
+    color     : (H, W, 3) uint8 source frame or its RGB PIL image
+    ids       : (H, W) int, the frame's instance-id mask (datasets.io.read_mask); the instance is where == instance_id
     model_key : cached instance model, or None (no model, e.g. Wild6D): zero NOCS channels, mask.nocs 0,
                 depth.Z 0, ``has_nocs: false``
     """
@@ -118,7 +119,7 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, vi
     for name, arr in (("nocs", nocs), ("ivfc", ivfc), ("ball", ball)):
         for c, cname in enumerate(cv.COORD_CHANNELS[name]):
             ch[cname] = arr[..., c]
-    vis = crop_nearest(visible, box, n, fill=False)
+    vis = crop_nearest(ids, box, n, fill=cv.MASK_BACKGROUND) == inst.instance_id
     for cname, m in zip(cv.MASK_CHANNELS, (m_nocs, m_ivfc, m_ball, vis)):
         ch[cname] = m.astype(np.float32)
     ch[cv.DEPTH_CHANNEL] = depth

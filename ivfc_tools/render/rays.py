@@ -29,37 +29,53 @@ class PosedRays:
         self.dd = x * x + (self.y * self.y + 1.0)[:, None]  # (h, w) |d|^2
         self.dt2 = self.dt * self.dt
         self.tt = float(self.t @ self.t)
+        self._obj_dirs: np.ndarray | None = None
 
-    def meets_sphere(self, rho: float) -> np.ndarray:
-        """(h, w) bool: the ray meets the sphere |p| <= rho in front of the camera (centre at positive d·t)."""
-        c = self.tt - (rho * self.s) ** 2
-        return (self.dd * c <= self.dt2) & (self.dt > 0)
+    @property
+    def obj_dirs(self) -> np.ndarray:
+        """(3, h * w) float64 ray directions in the object's NOCS frame, R^T d / s, component-major (row-major
+        pixels; cached). Separable: R^T d / s = (x R_0 + y R_1 + R_2) / s, R_i the rows of R, x = xu - skew y.
+        """
+        if self._obj_dirs is None:
+            R = self.R / self.s
+            row = (R[1] - self.skew * R[0])[:, None] * self.y[None, :] + R[2][:, None]  # (3, h)
+            col = R[0][:, None] * self.xu[None, :]  # (3, w)
+            self._obj_dirs = (row[:, :, None] + col[:, None, :]).reshape(3, -1)
+        return self._obj_dirs
 
-    def dirs(self, idx: np.ndarray) -> np.ndarray:
-        """(n, 3) float64 camera directions d (z = 1) of the flat pixel indices idx (row-major)."""
-        rows, cols = np.divmod(idx, self.width)
-        d = np.empty((len(idx), 3))
-        d[:, 1] = self.y[rows]
-        d[:, 0] = self.xu[cols]
-        if self.skew:
-            d[:, 0] -= self.skew * d[:, 1]
-        d[:, 2] = 1.0
-        return d
+    def obj_dirs_at(self, idx: np.ndarray) -> np.ndarray:
+        """(n, 3) float64 object-frame directions (see obj_dirs) of the flat pixel indices idx."""
+        D = self.obj_dirs
+        out = np.empty((len(idx), 3))
+        for k in range(3):
+            np.take(D[k], idx, out=out[:, k])
+        return out
+
+    @property
+    def obj_origin(self) -> np.ndarray:
+        """(3,) float64 the camera centre in the object's NOCS frame, -R^T t / s: p(λ) = obj_origin + λ obj_dirs."""
+        return -(self.R.T @ self.t) / self.s
+
+    def sphere_entry(self, rho: float) -> tuple[np.ndarray, np.ndarray]:
+        """(idx (n,) flat pixel indices whose ray meets the sphere |p| = rho in front of the camera, λ (n,)
+        float64 of the nearer root, where the ray enters it; negative only if the camera is inside)."""
+        disc = self.dt2 - self.dd * (self.tt - (rho * self.s) ** 2)
+        idx = np.flatnonzero((disc >= 0) & (self.dt > 0))
+        lam = (self.dt.reshape(-1)[idx] - np.sqrt(disc.reshape(-1)[idx])) / self.dd.reshape(-1)[idx]
+        return idx, lam
 
     def sphere_coords(self, radius: float):
         """Amodal (coords (h, w, 3) float32 NOCS, mask (h, w) bool) of the sphere |p| = radius.
 
         Nearest root λ = (dt - sqrt(dt^2 - dd c)) / dd, c = tt - (radius s)^2, hit where real and λ > 0;
-        p = R^T (λ d - t) / s.
+        p = R^T (λ d - t) / s = obj_origin + λ obj_dirs.
         """
         h, w = self.height, self.width
         disc = self.dt2 - self.dd * (self.tt - (radius * self.s) ** 2)
-        idx = np.flatnonzero(disc >= 0)
-        lam = (self.dt.reshape(-1)[idx] - np.sqrt(disc.reshape(-1)[idx])) / self.dd.reshape(-1)[idx]
-        front = lam > 0
-        idx, lam = idx[front], lam[front]
-        coords = np.zeros((h * w, 3), dtype=np.float32)
-        mask = np.zeros(h * w, dtype=bool)
-        mask[idx] = True
-        coords[idx] = ((lam[:, None] * self.dirs(idx) - self.t) @ self.R) / self.s
-        return coords.reshape(h, w, 3), mask.reshape(h, w)
+        lam = (self.dt - np.sqrt(np.maximum(disc, 0.0))) / self.dd
+        mask = (disc >= 0) & (lam > 0)
+        D, o = self.obj_dirs.reshape(3, h, w), self.obj_origin
+        coords = np.zeros((3, h, w), dtype=np.float32)  # component-major: returned as an (h, w, 3) view
+        for k in range(3):  # dense over the grid: cheaper than gathering the hit pixels
+            np.copyto(coords[k], lam * D[k] + o[k], casting="same_kind", where=mask)
+        return coords.transpose(1, 2, 0), mask
