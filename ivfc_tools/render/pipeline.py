@@ -21,9 +21,9 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +34,7 @@ from .backends import BACKENDS, make_backend
 from .datasets.base import Frame, Instance
 from .maps import MapParams, render_instance
 from .shards import TMP_SUFFIX, ShardError, ShardWriter, encode_sample, sha256_file
+from .workers import WorkerError
 
 STATE_DIR = ".ivfc-render"
 STAGES = ("read", "mesh", "render", "encode", "write")
@@ -88,6 +89,10 @@ def load_consensus(priors: Path, category: str):
     if len(mesh.faces) == 0 or not np.isfinite(mesh.vertices).all():
         raise RenderError(f"{consensus_path(priors, category)}: consensus mesh has no faces or non-finite vertices")
     return mesh
+
+
+def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces)
 
 
 def priors_hash(priors: Path, categories) -> str:
@@ -157,10 +162,15 @@ class _Clock:
 class Worker:
     """One process's renderer: a backend sized (map, map), a mesh cache, and the per-frame render loop."""
 
-    def __init__(self, backend: str, params: MapParams, priors: Path):
+    def __init__(self, backend: str, params: MapParams, priors: Path, consensus: dict | None = None,
+                 threads: int = 1):
+        """consensus: category -> (vertices (n, 3) float64, faces (m, 3)) already loaded by the caller (else
+        each worker reads PRIORS/<category>/consensus.obj itself); threads: the backend's (0 = all cores, for
+        a single in-process worker)."""
         self.params = params
         self.priors = Path(priors)
-        self.backend = make_backend(backend, params.map_size, params.map_size)
+        self.consensus = consensus or {}
+        self.backend = make_backend(backend, params.map_size, params.map_size, threads)
         self.bad: dict[str, str] = {}
         self.mesh_time = [0.0, 0.0]  # wall, CPU seconds spent loading meshes (moved to the "mesh" stage)
 
@@ -203,7 +213,15 @@ class Worker:
 
     def consensus_key(self, category: str) -> tuple[str | None, str | None]:
         key = f"consensus:{category}"
-        got = self._mesh(key, lambda: load_consensus(self.priors, category))
+
+        def load():
+            if category not in self.consensus:
+                return load_consensus(self.priors, category)
+            import trimesh
+
+            return trimesh.Trimesh(*self.consensus[category], process=False)
+
+        got = self._mesh(key, load)
         return got, (None if got else self.bad[key])
 
     def process(self, frame: Frame, items: list[tuple[int, Instance]]):
@@ -231,8 +249,7 @@ class Worker:
             reason = reason or creason
             if reason is None:
                 try:
-                    visible = ids == inst.instance_id
-                    sample = render_instance(self.backend, frame, inst, color, visible, self.params, mkey, ckey)
+                    sample = render_instance(self.backend, frame, inst, color, ids, self.params, mkey, ckey)
                 except ValueError as e:  # e.g. an empty bbox
                     reason = f"{frame.frame} #{inst.index}: {e}"
             tm.stop()
@@ -255,16 +272,43 @@ _WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                "LP_NUM_THREADS": "1"}  # llvmpipe: one render thread per worker, no oversubscription
 
 
-def _init_worker(backend: str, params: MapParams, priors: str) -> None:
+def _init_worker(backend: str, params: MapParams, priors: str, consensus: dict) -> None:
     global _WORKER
     for k, v in _WORKER_ENV.items():
         os.environ.setdefault(k, v)
-    _WORKER = Worker(backend, params, Path(priors))
+    _WORKER = Worker(backend, params, Path(priors), consensus)
 
 
 def _run_task(task):
     frame, items = task
     return _WORKER.process(frame, items)
+
+
+def _start_workers(cfg: RenderConfig, n: int, consensus: dict):
+    """n worker processes (workers.OrderedWorkers). The raycast backend forks them from this process (its
+    imports and the loaded consensus meshes are inherited: ready at once instead of ~2 s of imports each);
+    GL backends spawn fresh interpreters (a GL driver must never be forked) with one thread each for
+    BLAS/OpenMP/llvmpipe, set in the environment they start with (numpy reads it at import, before an
+    initializer could) and restored after."""
+    from .workers import OrderedWorkers
+
+    args = (cfg.backend, cfg.params, str(cfg.priors), consensus)
+    if cfg.backend == "raycast":
+        from .raycast import import_open3d
+
+        import_open3d()  # once here rather than in every child
+        return OrderedWorkers(n, "fork", _init_worker, args, _run_task)
+    saved = {k: os.environ.get(k) for k in _WORKER_ENV}
+    for k, v in _WORKER_ENV.items():
+        os.environ.setdefault(k, v)
+    try:
+        return OrderedWorkers(n, "spawn", _init_worker, args, _run_task)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 # --------------------------------------------------------------------------------------------- planning
@@ -314,9 +358,9 @@ def _versions() -> dict:
             out[p] = md.version(p)
         except md.PackageNotFoundError:
             pass
-    from .deflate import IMPLEMENTATION
+    from .deflate import implementation
 
-    out["deflate"] = IMPLEMENTATION  # the compressed bytes (shard sha256) depend on it
+    out["deflate"] = implementation()  # the compressed bytes (shard sha256) depend on it
     return out
 
 
@@ -359,8 +403,8 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
         raise RenderError("need --shard-size >= 1, --workers >= 1, 0 <= --shard-index < --num-shards")
     items = plan_items(frames)
     cats = sorted({inst.category for _, inst in items})
-    for c in cats:  # fail early and clearly: nothing can be rendered for a category without its prior
-        load_consensus(cfg.priors, c)
+    # loaded once here, handed to every worker; fails early and clearly (nothing renders without a prior)
+    consensus = {c: _mesh_arrays(load_consensus(cfg.priors, c)) for c in cats}
     phash = priors_hash(cfg.priors, cats)
     out = Path(cfg.out)
     (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
@@ -381,8 +425,12 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
     n_shards = math.ceil(len(items) / cfg.shard_size)
     mine = [j for j in range(n_shards) if j % cfg.num_shards == cfg.shard_index]
     todo, kept = [], []
+    known: dict[int, dict] = {}  # shard -> its verified state (kept ones now, rendered ones as they finish)
     for j in mine:
-        (kept if cfg.resume and _finished(out, shard_name(cfg, j)) else todo).append(j)
+        st = _finished(out, shard_name(cfg, j)) if cfg.resume else None
+        if st is not None:
+            known[j] = st
+        (kept if st is not None else todo).append(j)
     ids = [i for j in todo for i in range(j * cfg.shard_size, min((j + 1) * cfg.shard_size, len(items)))]
     tasks = tasks_for(items, ids)
 
@@ -390,27 +438,14 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
     rendered, skipped_now, n_samples = [], [], 0
     t_start = time.perf_counter()
     pool = None
+    closer, closing = ThreadPoolExecutor(max_workers=1), []
     try:
         if cfg.workers > 1 and len(tasks) > 1:
-            ctx = mp.get_context("spawn")
-            # One thread per worker for BLAS/OpenMP/llvmpipe: set in the environment the children start with
-            # (numpy reads it at import, before an initializer could), restored afterwards.
-            saved = {k: os.environ.get(k) for k in _WORKER_ENV}
-            for k, v in _WORKER_ENV.items():
-                os.environ.setdefault(k, v)
-            try:
-                pool = ctx.Pool(min(cfg.workers, len(tasks)), initializer=_init_worker,
-                                initargs=(cfg.backend, cfg.params, str(cfg.priors)))
-            finally:
-                for k, v in saved.items():
-                    if v is None:
-                        os.environ.pop(k, None)
-                    else:
-                        os.environ[k] = v
-            results = pool.imap(_run_task, tasks, chunksize=1)
+            pool = _start_workers(cfg, min(cfg.workers, len(tasks)), consensus)
+            results = pool.imap(tasks)
             worker = None
         else:
-            worker = Worker(cfg.backend, cfg.params, cfg.priors) if tasks else None
+            worker = Worker(cfg.backend, cfg.params, cfg.priors, consensus, threads=0) if tasks else None
             results = (worker.process(f, its) for f, its in tasks)
         from tqdm import tqdm
 
@@ -422,8 +457,8 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
             for i, key, members, reason in res:
                 j = i // cfg.shard_size
                 if j != cur:
-                    if writer is not None:
-                        rendered.append(_close_shard(out, writer, state, clock))
+                    if writer is not None:  # finished: fsync + rename + state file in the background
+                        closing.append(closer.submit(_close_shard, out, writer, state))
                     cur = j
                     name = shard_name(cfg, j)
                     writer = ShardWriter(out / name)
@@ -442,14 +477,15 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
                 clock.stop()
                 bar.update(1)
         if writer is not None:
-            rendered.append(_close_shard(out, writer, state, clock))
+            closing.append(closer.submit(_close_shard, out, writer, state))
+        rendered = [c.result() for c in closing]
         bar.close()
-    except ShardError as e:
+    except (ShardError, WorkerError) as e:
         raise RenderError(str(e)) from None
     finally:
         if pool is not None:
             pool.terminate()
-            pool.join()
+        closer.shutdown(wait=True)  # shards already complete are finished even when the run stops
         if "writer" in locals() and writer is not None and not writer.closed:
             writer.abort()
         if "worker" in locals() and worker is not None:
@@ -457,21 +493,25 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
     seconds = time.perf_counter() - t_start
     for r in rendered:
         skipped_now += r["skipped"]
-    manifest_path = _write_manifest(out, cfg, inv, n_shards, mine)
+    known.update((r["shard"], r) for r in rendered)
+    manifest_path = _write_manifest(out, cfg, inv, n_shards, mine, known)
     return RenderResult(manifest_path, [r["name"] for r in rendered], [shard_name(cfg, j) for j in kept],
                         n_samples, skipped_now, seconds, clock.wall, clock.cpu)
 
 
-def _close_shard(out: Path, writer: ShardWriter, state: dict, clock: _Clock) -> dict:
-    clock.start("write")
+def _close_shard(out: Path, writer: ShardWriter, state: dict) -> dict:
+    """Finish a complete shard (fsync, rename) and write its state file; runs in the closer thread while the
+    main thread goes on with the next shard (fsync of a 240 MB shard takes ~0.4 s)."""
     state["sha256"] = writer.close()
     _write_json_atomic(out / STATE_DIR / f"{state['name']}.json", state)
-    clock.stop()
     return state
 
 
-def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, n_shards: int, mine: list[int]) -> Path:
-    states = [_finished(out, shard_name(cfg, j)) for j in range(n_shards)]
+def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, n_shards: int, mine: list[int],
+                    known: dict[int, dict]) -> Path:
+    """known: the states of the shards this run verified or wrote (others, e.g. of other partitions, are
+    read and their sha256 checked here)."""
+    states = [known[j] if j in known else _finished(out, shard_name(cfg, j)) for j in range(n_shards)]
     complete = all(s is not None for s in states)
     sel = range(n_shards) if complete else mine
     shards = [{"name": states[j]["name"], "samples": states[j]["samples"], "sha256": states[j]["sha256"],

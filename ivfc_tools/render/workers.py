@@ -1,0 +1,115 @@
+"""An ordered parallel map over worker processes, each talking to the main process over its own pipe.
+
+``multiprocessing.Pool`` costs the main process ~1.5 ms of CPU per 240 kB result (its handler threads and
+queues); a plain duplex pipe per worker costs ~0.1 ms, which matters when the main process shares the
+machine's two cores with the workers. Tasks go out in order, at most ``depth`` outstanding per worker (the
+next to whichever worker answers first); results come back in task order.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import multiprocessing.connection as mpc
+import signal
+import traceback
+
+
+class WorkerError(RuntimeError):
+    """A worker raised (message: its exception, one line) or died."""
+
+
+def _loop(conn, initializer, initargs, fn) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle (it stops us)
+    try:
+        initializer(*initargs)
+    except BaseException as e:  # report and exit: the main process raises it
+        conn.send((-1, None, f"worker start-up failed: {type(e).__name__}: {e}"))
+        return
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg is None:
+            return
+        idx, task = msg
+        try:
+            conn.send((idx, fn(task), None))
+        except BaseException as e:
+            last = traceback.extract_tb(e.__traceback__)[-1]
+            conn.send((idx, None, f"{type(e).__name__}: {e} ({last.filename}:{last.lineno})"))
+
+
+class OrderedWorkers:
+    """``n`` processes of start method ``method`` ('fork' or 'spawn'), each running ``initializer(*initargs)``
+    once, then ``fn(task)`` per task. ``fn`` and ``initializer`` must be module-level functions."""
+
+    def __init__(self, n: int, method: str, initializer, initargs: tuple, fn, depth: int = 2):
+        ctx = mp.get_context(method)
+        self.depth = depth
+        self.conns, self.procs = [], []
+        for _ in range(n):
+            here, there = ctx.Pipe(duplex=True)
+            p = ctx.Process(target=_loop, args=(there, initializer, initargs, fn), daemon=True)
+            p.start()
+            there.close()
+            self.conns.append(here)
+            self.procs.append(p)
+
+    def imap(self, tasks):
+        """Results of ``fn`` over ``tasks`` in task order; WorkerError if a worker fails or dies."""
+        tasks = list(tasks)
+        nxt, emit = 0, 0
+        done: dict[int, object] = {}
+        pending = {c: 0 for c in self.conns}
+
+        def feed(c):
+            nonlocal nxt
+            while pending[c] < self.depth and nxt < len(tasks):
+                c.send((nxt, tasks[nxt]))
+                pending[c] += 1
+                nxt += 1
+
+        for c in self.conns:
+            feed(c)
+        while emit < len(tasks):
+            while emit in done:
+                yield done.pop(emit)
+                emit += 1
+            if emit >= len(tasks):
+                break
+            for c in mpc.wait([c for c in self.conns if pending[c]]):
+                try:
+                    idx, res, err = c.recv()
+                except (EOFError, OSError):
+                    raise WorkerError("a render worker died (killed, out of memory or crashed)") from None
+                if err is not None:
+                    raise WorkerError(err)
+                pending[c] -= 1
+                done[idx] = res
+                feed(c)
+
+    def close(self) -> None:
+        """Stop the workers (idempotent): a polite stop, then terminate what is left."""
+        for c in self.conns:
+            try:
+                c.send(None)
+            except OSError:
+                pass
+        for p in self.procs:
+            p.join(timeout=2)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+        for c in self.conns:
+            c.close()
+        self.conns, self.procs = [], []
+
+    def terminate(self) -> None:
+        for p in self.procs:
+            if p.is_alive():
+                p.terminate()
+        for p in self.procs:
+            p.join()
+        for c in self.conns:
+            c.close()
+        self.conns, self.procs = [], []
