@@ -167,26 +167,23 @@ def test_resampling_conventions():
         crop_box((3, 3, 3, 9), 2.0)
 
 
-def test_bilinear_crop_both_pillow_paths_match_the_reference():
-    """Up-sampling crops inside the image take Pillow's resize, the rest its affine transform: both within 1."""
-    from PIL import Image
-
+def test_bilinear_crop_matches_the_reference_inside_outside_up_and_down():
+    """Crops inside the image and leaving it (black there, edges included), up- and down-sampling: within 1."""
     rng = np.random.default_rng(7)
     rgb = rng.integers(0, 256, (90, 120, 3)).astype(np.uint8)
-    paths = set()
+    kinds, total = set(), 0.0
     for _ in range(60):
         x1, y1 = rng.uniform(-20, 110), rng.uniform(-20, 80)
         w = rng.uniform(3, 60)
         box = crop_box((x1, y1, x1 + w, y1 + rng.uniform(0.5, 1.0) * w), float(rng.uniform(1.0, 2.5)))
         n = int(rng.integers(16, 80))
         inside = box.x0 >= 0.5 and box.y0 >= 0.5 and box.x0 + box.side <= 119.5 and box.y0 + box.side <= 89.5
-        paths.add(inside and box.scale(n) >= 1.0)
-        ref = crop_bilinear_reference(rgb, box, n).astype(int)
-        xs, ys = box.source_coords(n)  # compare where all four neighbours are in the image (Pillow's affine
-        ok = ((ys >= 0.5) & (ys <= 89.5))[:, None] & ((xs >= 0.5) & (xs <= 119.5))[None, :]  # fills the rest)
-        for src in (rgb, Image.fromarray(rgb)):
-            assert np.abs(crop_bilinear(src, box, n).astype(int) - ref)[ok].max(initial=0) <= 1
-    assert paths == {True, False}
+        kinds.add((inside, box.scale(n) >= 1.0))
+        d = np.abs(crop_bilinear(rgb, box, n).astype(int) - crop_bilinear_reference(rgb, box, n).astype(int))
+        assert d.max() <= 1
+        total += d.mean()
+    assert kinds == {(True, True), (True, False), (False, True), (False, False)}
+    assert total / 60 < 0.05  # off by one only where rounding ties
 
 
 def test_raycast_bounding_sphere_culling_is_exact(scenes):
@@ -199,10 +196,10 @@ def test_raycast_bounding_sphere_culling_is_exact(scenes):
         for inst in f.instances:
             K = crop_box(inst.bbox_xyxy, 1.2).K(f.K, 64)  # tight crop: the sphere test culls little, edges matter
             d, c, m = be.object_coords(inst.model, inst.s, inst.R, inst.t, K)
-            scene, tri, r = be._scenes[inst.model]
-            be._scenes[inst.model] = (scene, tri, 1e9)  # a sphere containing everything: no culling
+            scene, r = be._scenes[inst.model]
+            be._scenes[inst.model] = (scene, 1e9)  # a sphere containing everything: no culling
             d2, c2, m2 = be.object_coords(inst.model, inst.s, inst.R, inst.t, K)
-            be._scenes[inst.model] = (scene, tri, r)
+            be._scenes[inst.model] = (scene, r)
             np.testing.assert_array_equal(m, m2)  # same hits; rays start on the (other) sphere: same points
             np.testing.assert_allclose(c, c2, rtol=0, atol=1e-4)  # camera-origin rays: float32 open3d, ~3e-5
             np.testing.assert_allclose(d, d2, rtol=0, atol=1e-5)

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image
 
 
 @dataclass(frozen=True)
@@ -72,28 +71,29 @@ def crop_nearest(img: np.ndarray, box: CropBox, size: int, fill=0) -> np.ndarray
     return out
 
 
-def crop_bilinear(rgb, box: CropBox, size: int) -> np.ndarray:
-    """Bilinear resampling of an RGB uint8 image over the crop box -> (size, size, 3) uint8.
+def crop_bilinear(rgb: np.ndarray, box: CropBox, size: int) -> np.ndarray:
+    """Bilinear resampling of an (H, W, 3) uint8 image over the crop box -> (size, size, 3) uint8.
 
-    rgb: (H, W, 3) uint8 array or an RGB PIL image (no copy). Samples at the crop pixel centres (pixel-centre
-    convention on both grids); outside the image is black. Uses Pillow (C, pixel-centre aware): its separable
-    ``resize`` when the crop upsamples (side <= size) and lies half a pixel inside the image (there its
-    support-1 triangle filter is exactly bilinear interpolation, 2.4x faster), else the general affine
-    transform. ``crop_bilinear_reference`` is the numpy definition both are tested against (|diff| <= 1).
+    Samples at the crop pixel centres (pixel-centre convention on both grids; point sampling, no
+    anti-aliasing, as GIVEPose's own crops); outside the image is black. OpenCV's warpAffine (1/32-pixel fixed
+    point, 5-10x faster than Pillow's resampling); :func:`crop_bilinear_reference` is the numpy definition
+    it is tested against (|diff| <= 1).
     """
-    im = rgb if isinstance(rgb, Image.Image) else Image.fromarray(np.ascontiguousarray(rgb))
-    if im.mode != "RGB":
-        im = im.convert("RGB")
-    W, H = im.size
+    import cv2
+
     sc = box.scale(size)
-    x1, y1 = box.x0 + box.side, box.y0 + box.side
-    if sc >= 1.0 and box.x0 >= 0.5 and box.y0 >= 0.5 and x1 <= W - 0.5 and y1 <= H - 0.5:
-        out = im.resize((size, size), Image.Resampling.BILINEAR, box=(box.x0, box.y0, x1, y1))
-    else:
-        data = (1.0 / sc, 0.0, box.x0, 0.0, 1.0 / sc, box.y0)
-        out = im.transform((size, size), Image.Transform.AFFINE, data, resample=Image.Resampling.BILINEAR,
-                           fillcolor=0)
-    return np.asarray(out)
+    # OpenCV puts pixel centres at integers: crop centre j maps to source x0 + (j + 0.5) / sc - 0.5
+    M = np.array([[1.0 / sc, 0.0, box.x0 + 0.5 / sc - 0.5], [0.0, 1.0 / sc, box.y0 + 0.5 / sc - 0.5]])
+    return cv2.warpAffine(np.ascontiguousarray(rgb, dtype=np.uint8), M, (size, size),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=(0, 0, 0))
+
+
+def single_threaded() -> None:
+    """One OpenCV thread in this process (a render worker: the machine's cores already run one each)."""
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def crop_bilinear_reference(rgb: np.ndarray, box: CropBox, size: int) -> np.ndarray:

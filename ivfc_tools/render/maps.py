@@ -97,7 +97,7 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, id
     """Render one instance.
 
     backend   : a backends.py backend sized (map_size, map_size) holding ``model_key`` and ``consensus_key``
-    color     : (H, W, 3) uint8 source frame or its RGB PIL image
+    color     : (H, W, 3) uint8 source frame
     ids       : (H, W) int, the frame's instance-id mask (datasets.io.read_mask); the instance is where == instance_id
     model_key : cached instance model, or None (no model, e.g. Wild6D): zero NOCS channels, mask.nocs 0,
                 depth.Z 0, ``has_nocs: false``

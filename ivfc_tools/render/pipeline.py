@@ -112,18 +112,16 @@ def priors_hash(priors: Path, categories) -> str:
 
 # --------------------------------------------------------------------------------------------- frames
 def read_frame_images(frame: Frame):
-    """What rendering needs of a frame, decoded once: (colour as an RGB PIL image, mask ids (H, W) int32).
+    """What rendering needs of a frame, decoded once: (colour (H, W, 3) uint8 RGB, mask ids (H, W) int32).
 
-    Read with the dataset readers' own functions (datasets.io; DatasetError naming the file); the colour stays a
-    PIL image for the crop resampler. Depth is not read.
+    Read with the dataset readers' own functions (datasets.io; DatasetError naming the file). Depth is not read.
     """
-    from .datasets.io import DatasetError, read_color_pil, read_mask
+    from .datasets.io import DatasetError, read_color, read_mask
 
-    color = read_color_pil(frame.color_path)
+    color = read_color(frame.color_path)
     ids = read_mask(frame.mask_path, getattr(frame, "mask_kind", "ids"))
-    if ids.shape != (color.height, color.width):
-        raise DatasetError(frame.mask_path, f"mask {ids.shape} and colour {(color.height, color.width)} differ "
-                           "in size")
+    if ids.shape != color.shape[:2]:
+        raise DatasetError(frame.mask_path, f"mask {ids.shape} and colour {color.shape[:2]} differ in size")
     return color, ids
 
 
@@ -274,8 +272,11 @@ _WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
 
 def _init_worker(backend: str, params: MapParams, priors: str, consensus: dict) -> None:
     global _WORKER
+    from .crop import single_threaded
+
     for k, v in _WORKER_ENV.items():
         os.environ.setdefault(k, v)
+    single_threaded()
     _WORKER = Worker(backend, params, Path(priors), consensus)
 
 

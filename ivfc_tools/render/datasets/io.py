@@ -80,11 +80,6 @@ def _open_image(path) -> np.ndarray:
     return np.asarray(open_image(path)) if a is None else a
 
 
-def read_color_pil(path) -> Image.Image:
-    """Colour image as an RGB PIL image (for resamplers that take one; same checks as :func:`read_color`)."""
-    return Image.fromarray(read_color(path))
-
-
 def read_color(path) -> np.ndarray:
     """Colour image -> (h, w, 3) uint8 RGB (alpha dropped, grey expanded)."""
     a = _open_image(path)
