@@ -110,12 +110,14 @@ def test_partition_union_equals_single_run_and_resume(data, tmp_path):
         run_render(frames, _cfg(root, part, resume=True, params=MapParams(map_size=32, rgb_size=64)))
 
 
-def test_workers_1_and_2_identical_with_egl(data, tmp_path):
+@pytest.mark.parametrize("backend,workers", [("egl", 2), ("raycast", 3)])
+def test_workers_give_identical_shards(data, tmp_path, backend, workers):
+    """egl workers are spawned, raycast workers forked (with the parent's consensus meshes): same bytes."""
     root, frames = data
-    a = run_render(frames, _cfg(root, tmp_path / "w1", backend="egl", workers=1, shard_size=6))
-    b = run_render(frames, _cfg(root, tmp_path / "w2", backend="egl", workers=2, shard_size=6))
+    a = run_render(frames, _cfg(root, tmp_path / "w1", backend=backend, workers=1, shard_size=6))
+    b = run_render(frames, _cfg(root, tmp_path / "wn", backend=backend, workers=workers, shard_size=6))
     assert a.samples == b.samples > 0
-    assert _tree(tmp_path / "w1") == _tree(tmp_path / "w2")
+    assert _tree(tmp_path / "w1") == _tree(tmp_path / "wn")
 
 
 def test_bad_inputs(data, tmp_path, monkeypatch):

@@ -97,7 +97,8 @@ class ShardWriter:
         self._last = None
         try:
             self._raw = open(self.tmp, "wb")
-            self._tar = tarfile.open(fileobj=_HashingWriter(self._raw, self.h), mode="w", format=tarfile.GNU_FORMAT)
+            self._tar = tarfile.open(fileobj=_HashingWriter(self._raw, self.h), mode="w", format=tarfile.GNU_FORMAT,
+                                     copybufsize=1 << 24)  # a member in one write (not 16 kB pieces)
         except OSError as e:
             self._fail(e)
 

@@ -65,7 +65,10 @@ class OrderedWorkers:
         def feed(c):
             nonlocal nxt
             while pending[c] < self.depth and nxt < len(tasks):
-                c.send((nxt, tasks[nxt]))
+                try:
+                    c.send((nxt, tasks[nxt]))
+                except OSError:  # its end of the pipe is gone
+                    raise WorkerError("a render worker died (killed, out of memory or crashed)") from None
                 pending[c] += 1
                 nxt += 1
 
