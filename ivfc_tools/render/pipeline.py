@@ -285,31 +285,56 @@ def _run_task(task):
     return _WORKER.process(frame, items)
 
 
-def _start_workers(cfg: RenderConfig, n: int, consensus: dict):
-    """n worker processes (workers.OrderedWorkers). The raycast backend forks them from this process (its
-    imports and the loaded consensus meshes are inherited: ready at once instead of ~2 s of imports each);
-    GL backends spawn fresh interpreters (a GL driver must never be forked) with one thread each for
-    BLAS/OpenMP/llvmpipe, set in the environment they start with (numpy reads it at import, before an
-    initializer could) and restored after."""
-    from .workers import OrderedWorkers
+_FORKSERVER_PRELOAD = ["ivfc_tools.render.pipeline", "ivfc_tools.render.raycast", "ivfc_tools.meshio", "open3d",
+                       "cv2", "pyspng", "zlib_ng.zlib_ng"]
+"""What the raycast workers' fork server imports once (~1.8 s), so that each worker forks from it ready."""
 
-    args = (cfg.backend, cfg.params, str(cfg.priors), consensus)
-    if cfg.backend == "raycast":
-        from .raycast import import_open3d
 
-        import_open3d()  # once here rather than in every child
-        return OrderedWorkers(n, "fork", _init_worker, args, _run_task)
-    saved = {k: os.environ.get(k) for k in _WORKER_ENV}
-    for k, v in _WORKER_ENV.items():
-        os.environ.setdefault(k, v)
-    try:
-        return OrderedWorkers(n, "spawn", _init_worker, args, _run_task)
-    finally:
-        for k, v in saved.items():
+class _WorkerEnv:
+    """One thread per worker for BLAS/OpenMP/llvmpipe: set in the environment the worker processes (or their
+    fork server) start with (numpy reads it at import, before an initializer could), restored afterwards."""
+
+    def __enter__(self):
+        self.saved = {k: os.environ.get(k) for k in _WORKER_ENV}
+        for k, v in _WORKER_ENV.items():
+            os.environ.setdefault(k, v)
+
+    def __exit__(self, *exc):
+        for k, v in self.saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def _prestart(cfg: RenderConfig) -> None:
+    """Start the raycast workers' fork server now, so that its imports overlap the planning and the loading
+    of the priors here (a no-op for GL backends and single-process runs)."""
+    if cfg.backend != "raycast" or cfg.workers < 2:
+        return
+    import multiprocessing as mp
+    from multiprocessing import forkserver
+
+    with _WorkerEnv():
+        mp.get_context("forkserver").set_forkserver_preload(_FORKSERVER_PRELOAD)
+        forkserver.ensure_running()
+
+
+def _start_workers(cfg: RenderConfig, n: int, consensus: dict):
+    """n worker processes (workers.OrderedWorkers), each with the consensus meshes loaded here.
+
+    raycast: forked from a fork server (a clean process that imported open3d & co once, _prestart): ready at
+    once, and safe whatever threads this process has started (forking this process itself deadlocks once
+    OpenCV or open3d ran thread pools in it). GL backends: fresh spawned interpreters (a GL driver must never be
+    forked, and each chooses its GL platform before importing OpenGL)."""
+    from .workers import OrderedWorkers
+
+    args = (cfg.backend, cfg.params, str(cfg.priors), consensus)
+    with _WorkerEnv():
+        if cfg.backend == "raycast":
+            _prestart(cfg)
+            return OrderedWorkers(n, "forkserver", _init_worker, args, _run_task)
+        return OrderedWorkers(n, "spawn", _init_worker, args, _run_task)
 
 
 # --------------------------------------------------------------------------------------------- planning
@@ -390,6 +415,10 @@ class RenderResult:
     """stage -> wall seconds (read/render/encode summed over workers; write in the main process)"""
     cpu: dict
     """stage -> CPU seconds (process_time of the process doing it, GL driver threads included)"""
+    startup: float = 0.0
+    """seconds from the call to the first rendered frame (planning, priors, worker start-up)"""
+    steady: float = 0.0
+    """instances/s from the first rendered frame to the last (start-up and the final shard's close excluded)"""
 
     @property
     def rate(self) -> float:
@@ -398,8 +427,10 @@ class RenderResult:
 
 def run_render(frames, cfg: RenderConfig) -> RenderResult:
     """Render a split (see module doc). RenderError for anything that stops the run (nothing complete lost)."""
+    t_call = time.perf_counter()
     if cfg.backend not in BACKENDS:
         raise RenderError(f"--backend {cfg.backend!r}: expected one of {', '.join(BACKENDS)}")
+    _prestart(cfg)
     if cfg.shard_size < 1 or cfg.workers < 1 or cfg.num_shards < 1 or not 0 <= cfg.shard_index < cfg.num_shards:
         raise RenderError("need --shard-size >= 1, --workers >= 1, 0 <= --shard-index < --num-shards")
     items = plan_items(frames)
@@ -453,7 +484,12 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
         bar = tqdm(total=len(ids), unit="inst", desc=f"render {cfg.dataset}/{cfg.split}",
                    disable=not cfg.progress, dynamic_ncols=True)
         writer, cur, state = None, None, None
+        t_first = t_last = None
+        n_first = 0
         for res, tm in results:
+            t_last = time.perf_counter()
+            if t_first is None:
+                t_first, n_first = t_last, len(res)
             clock.add(tm)
             for i, key, members, reason in res:
                 j = i // cfg.shard_size
@@ -496,8 +532,10 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
         skipped_now += r["skipped"]
     known.update((r["shard"], r) for r in rendered)
     manifest_path = _write_manifest(out, cfg, inv, n_shards, mine, known)
+    startup = (t_first or time.perf_counter()) - t_call
+    steady = (len(ids) - n_first) / (t_last - t_first) if t_first is not None and t_last > t_first else 0.0
     return RenderResult(manifest_path, [r["name"] for r in rendered], [shard_name(cfg, j) for j in kept],
-                        n_samples, skipped_now, seconds, clock.wall, clock.cpu)
+                        n_samples, skipped_now, seconds, clock.wall, clock.cpu, startup, steady)
 
 
 def _close_shard(out: Path, writer: ShardWriter, state: dict) -> dict:
