@@ -129,3 +129,15 @@ def test_writer_without_zlib_ng_or_libdeflate_is_read_the_same(monkeypatch):
     zeros = {k: np.zeros((16, 8)) for k in ch}  # all-zero blocks compress; incompressible ones are stored raw
     out, _ = read_exr(write_exr(None, zeros, {}))
     assert all(np.all(v == 0) for v in out.values())
+
+
+def test_bool_masks_are_written_as_the_same_half_bits():
+    """Masks given as bool take the fast 0/1 -> half path: the same bytes as float or uint8 0/1 masks."""
+    ch = _channels(h=40, w=33, seed=9)
+    as_bool = {k: (v.astype(bool) if k in cv.MASK_CHANNELS else v) for k, v in ch.items()}
+    as_float = {k: (v.astype(np.float32) if k in cv.MASK_CHANNELS else v) for k, v in ch.items()}
+    a, b, c = (write_exr(None, x, META) for x in (as_bool, as_float, ch))
+    assert a == b == c
+    out, _ = read_exr(a)
+    for k in cv.MASK_CHANNELS:
+        np.testing.assert_array_equal(out[k], ch[k].astype(np.float32))

@@ -47,6 +47,7 @@ def _channel_dtype(name: str, half: bool) -> type:
 _PIXEL_TYPE = {("u", 4): 0, ("f", 2): 1, ("f", 4): 2}  # (kind, bytes) -> OpenEXR UINT, HALF, FLOAT
 _ZIP_COMPRESSION = 3  # OpenEXR Compression enum: NO 0, RLE 1, ZIPS 2, ZIP 3, PIZ 4
 _ZIP_LINES = 16  # scanlines per ZIP chunk
+_HALF_ONE = 0x3C00  # 1.0 as IEEE half
 _ZERO_BLOCKS: dict[int, bytes] = {}  # compressed all-zero ZIP block of n bytes (per process)
 
 
@@ -134,7 +135,11 @@ def encode_exr(channels: dict[str, np.ndarray], meta: dict | str, half: bool = F
     rows = np.empty((h, sum(widths)), np.uint8)
     col = 0
     for n, nb in zip(names, widths):
-        rows[:, col:col + nb].view(dtypes[n])[:] = arrays[n]
+        a, dst = arrays[n], rows[:, col:col + nb]
+        if a.dtype == bool and dtypes[n].kind == "f" and dtypes[n].itemsize == 2:  # a mask: 0/1 as half bits,
+            np.multiply(a, np.uint16(_HALF_ONE), out=dst.view("<u2"))  # 25x faster than numpy's float->half
+        else:
+            dst.view(dtypes[n])[:] = a
         col += nb
     meta_json = meta if isinstance(meta, str) else json.dumps(meta, sort_keys=True, separators=(",", ":"))
     header = _header(names, dtypes, w, h, meta_json)

@@ -34,7 +34,8 @@ class MapParams:
 
 @dataclass
 class Sample:
-    """A rendered instance. channels: name -> (map, map) array (conventions channel names);
+    """A rendered instance. channels: name -> (map, map) array (conventions channel names; float32 maps and
+    depth, bool masks);
     rgb (rgb, rgb, 3) uint8; meta: the sample JSON (issue 5 fields + has_nocs)."""
 
     key: str
@@ -121,7 +122,7 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, id
             ch[cname] = arr[..., c]
     vis = crop_nearest(ids, box, n, fill=cv.MASK_BACKGROUND) == inst.instance_id
     for cname, m in zip(cv.MASK_CHANNELS, (m_nocs, m_ivfc, m_ball, vis)):
-        ch[cname] = m.astype(np.float32)
+        ch[cname] = m  # bool (the EXR writer stores it as half 0/1)
     ch[cv.DEPTH_CHANNEL] = depth
     rgb = crop_bilinear(color, box, params.rgb_size)
     visib = float((vis & m_nocs).sum() / m_nocs.sum()) if model_key is not None and m_nocs.any() else None
