@@ -1,7 +1,8 @@
 """The ``ivfc`` command: one click group, a subcommand per stage.
 
 Each stage owns its commands in ``ivfc_tools/<stage>/cli.py`` (a click command or group named in
-``_COMMANDS``); this module only assembles them, so ``ivfc --help`` lists exactly what is implemented.
+``_COMMANDS``); this module only names them and imports a stage when its command runs (or for ``--help``), so
+``ivfc render`` does not import torch and a render worker process starts without the training stack.
 """
 from __future__ import annotations
 
@@ -11,42 +12,40 @@ import click
 
 from . import __version__
 
-# (module, attribute) of every subcommand, in pipeline order.
-_COMMANDS = [
-    ("ivfc_tools.synth.cli", "synth"),
-    ("ivfc_tools.prior.cli", "build_prior"),
-    ("ivfc_tools.render.datasets.cli", "datasets"),
-    ("ivfc_tools.render.cli", "render"),
-    ("ivfc_tools.render.cli", "inspect"),
-    ("ivfc_tools.render.cli", "preview"),
-    ("ivfc_tools.render.cli", "export"),
-    ("ivfc_tools.train.cli", "train"),
-    ("ivfc_tools.train.cli", "eval_"),
-    ("ivfc_tools.train.cli", "experiment"),
-    ("ivfc_tools.demo", "demo"),
-]
+# command name -> (module, attribute), in pipeline order.
+_COMMANDS = {
+    "synth": ("ivfc_tools.synth.cli", "synth"),
+    "build-prior": ("ivfc_tools.prior.cli", "build_prior"),
+    "datasets": ("ivfc_tools.render.datasets.cli", "datasets"),
+    "render": ("ivfc_tools.render.cli", "render"),
+    "inspect": ("ivfc_tools.render.cli", "inspect"),
+    "preview": ("ivfc_tools.render.cli", "preview"),
+    "export": ("ivfc_tools.render.cli", "export"),
+    "train": ("ivfc_tools.train.cli", "train"),
+    "eval": ("ivfc_tools.train.cli", "eval_"),
+    "experiment": ("ivfc_tools.train.cli", "experiment"),
+    "demo": ("ivfc_tools.demo", "demo"),
+}
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _LazyGroup(click.Group):
+    """A group whose subcommands are imported on first use."""
+
+    def list_commands(self, ctx) -> list[str]:
+        return sorted(_COMMANDS)
+
+    def get_command(self, ctx, name: str):
+        if name not in _COMMANDS:
+            return None
+        module, attr = _COMMANDS[name]
+        return getattr(importlib.import_module(module), attr)
+
+
+@click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="ivfc")
 def main() -> None:
     """ivfc: NOCS, IVFC and Ball maps for GIVEPose-style category-level pose estimation."""
 
-
-def _register() -> None:
-    for module, attr in _COMMANDS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:  # a stage not built yet: its command is simply absent
-            if e.name == module:
-                continue
-            raise
-        cmd = getattr(mod, attr, None)
-        if cmd is not None:
-            main.add_command(cmd)
-
-
-_register()
 
 if __name__ == "__main__":
     main()
