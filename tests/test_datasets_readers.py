@@ -155,12 +155,17 @@ def test_check_cli_on_good_data(fixture):
     assert "camera25 val: 2 of 2 frames usable; instances 6" in res.output
 
 
+def _skips_of(ds):
+    list(ds.frames(verify_color=True))
+    return ds.skipped
+
+
 def _truncate(p: Path):
     b = p.read_bytes()
     p.write_bytes(b[: len(b) // 2])
 
 
-def test_broken_input_reported_file_by_file(tmp_path):
+def test_broken_input_reported_file_by_file(tmp_path, monkeypatch):
     root = F.copy_root(tmp_path / "data")
     tr = root / "Real" / "train" / "scene_1"
     _truncate(tr / "0001_color.png")
@@ -177,13 +182,23 @@ def test_broken_input_reported_file_by_file(tmp_path):
     shutil.rmtree(root / "CAMERA" / "val")
 
     ds = open_dataset("real275", root, "train")
-    good = [f.frame for f in ds.frames()]
+    fast = [f.frame for f in ds.frames()]  # the colour is only sized by its header: its damage shows later
+    assert fast == ["scene_1/0001", "scene_2/0001"]
+    good = [f.frame for f in ds.frames(verify_color=True)]  # as `ivfc datasets check` reads
     assert good == ["scene_2/0001"]
     errs = {Path(s.path).name: s.reason for s in ds.skipped if s.kind == "error"}
     assert "truncated" in errs["0001_color.png"] or "unreadable" in errs["0001_color.png"]
     assert "corrupt pickle" in errs["0002_label.pkl"]
     assert "mask ids [1] absent from 0003_meta.txt" == errs["0003_mask.png"]
     assert errs["0000_depth.png"] == "missing file"
+    # loading in worker processes: the same frames, the same skips, the same order
+    from ivfc_tools.render.datasets import base
+
+    monkeypatch.setattr(base, "_FRAME_CHUNK", 2)  # several tasks even on this small split
+    for method in ("fork", "spawn"):
+        par = [f.frame for f in ds.frames(verify_color=True, workers=2, method=method)]
+        assert par == good and sorted(map(tuple, ds.skipped)) == sorted(
+            map(tuple, _skips_of(open_dataset("real275", root, "train"))))
 
     runner = CliRunner()
     res = runner.invoke(datasets_cli, ["check", "--dataset", "real275", "--root", str(root), "--split", "train"])
@@ -238,3 +253,29 @@ def test_meta_instance_absent_from_mask_is_reported(tmp_path):
     assert [i.instance_id for i in fr.instances] == [1, 2, 3]
     (s,) = [s for s in ds.skipped if s.path.endswith("0000_mask.png#9")]
     assert s.kind == "filter" and "not visible in the mask" in s.reason
+
+
+def test_mask_stats_and_header_size(tmp_path):
+    """base.mask_stats: boxes, pixel and valid-depth counts as the direct definitions; image_size from headers."""
+    from PIL import Image
+
+    from ivfc_tools.render.datasets.base import mask_stats
+
+    rng = np.random.default_rng(4)
+    ids = np.full((60, 80), 255, np.int32)
+    ids[5:20, 10:31] = 3
+    ids[30:55, 40:44] = 7
+    ids[rng.random(ids.shape) < 0.02] = 255  # holes
+    valid = rng.random(ids.shape) < 0.7
+    stats, covered = mask_stats(ids, [3, 7, 9], valid)
+    assert covered and set(stats) == {3, 7}
+    for i, st in stats.items():
+        assert st.box == cv.mask_bbox_xyxy(ids == i)
+        assert st.pixels == int((ids == i).sum()) and st.valid == int(((ids == i) & valid).sum())
+    ids[0, 0] = 5  # an id no candidate covers
+    assert mask_stats(ids, [3, 7], valid)[1] is False
+    Image.fromarray(np.zeros((37, 53, 3), np.uint8)).save(tmp_path / "a.png")
+    Image.fromarray(np.zeros((37, 53, 3), np.uint8)).save(tmp_path / "a.jpg")
+    assert dio.image_size(tmp_path / "a.png") == dio.image_size(tmp_path / "a.jpg") == (53, 37)
+    with pytest.raises(DatasetError, match="missing file"):
+        dio.image_size(tmp_path / "none.png")

@@ -10,13 +10,14 @@ from .. import conventions as cv
 from .backends import BACKENDS
 
 
-def _open_frames(dataset, root, split, cache_dir, mug_meta):
-    """(frames, reader skips) of a split; ClickException with the reader's one-line message on failure."""
+def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1):
+    """(frames, reader skips) of a split, read by ``workers`` processes; ClickException with the reader's
+    one-line message on failure."""
     from .datasets import DatasetError, open_dataset
 
     try:
         ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
-        frames = list(ds.frames())
+        frames = list(ds.frames(progress=True, workers=workers))
     except DatasetError as e:
         raise click.ClickException(str(e)) from None
     return frames, list(ds.skipped)
@@ -61,11 +62,13 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
            ball_radius, half, shard_size, num_shards, shard_index, resume):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
     from .maps import MapParams
-    from .pipeline import RenderConfig, RenderError, run_render
+    from .pipeline import RenderConfig, RenderError, prestart, run_render
 
     if shard_index >= num_shards:
         raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta)
+    prestart(backend, workers)  # the workers' imports overlap the reading of the split
+    loaders = workers if backend == "raycast" else 1  # (GL runs spawn their workers later, fresh)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, loaders)
     cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
                        backend=backend, workers=workers,
                        params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,

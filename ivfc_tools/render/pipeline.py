@@ -307,10 +307,11 @@ class _WorkerEnv:
                 os.environ[k] = v
 
 
-def _prestart(cfg: RenderConfig) -> None:
-    """Start the raycast workers' fork server now, so that its imports overlap the planning and the loading
-    of the priors here (a no-op for GL backends and single-process runs)."""
-    if cfg.backend != "raycast" or cfg.workers < 2:
+def prestart(backend: str, workers: int) -> None:
+    """Start the raycast workers' fork server now, so that its imports overlap what this process does
+    meanwhile (reading the dataset, planning, loading the priors); a no-op for GL backends and single-process
+    runs. ``Dataset.frames(workers=N)`` forks its loaders from the same server."""
+    if backend != "raycast" or workers < 2:
         return
     import multiprocessing as mp
     from multiprocessing import forkserver
@@ -323,7 +324,7 @@ def _prestart(cfg: RenderConfig) -> None:
 def _start_workers(cfg: RenderConfig, n: int, consensus: dict):
     """n worker processes (workers.OrderedWorkers), each with the consensus meshes loaded here.
 
-    raycast: forked from a fork server (a clean process that imported open3d & co once, _prestart): ready at
+    raycast: forked from a fork server (a clean process that imported open3d & co once, :func:`prestart`): ready at
     once, and safe whatever threads this process has started (forking this process itself deadlocks once
     OpenCV or open3d ran thread pools in it). GL backends: fresh spawned interpreters (a GL driver must never be
     forked, and each chooses its GL platform before importing OpenGL)."""
@@ -332,7 +333,7 @@ def _start_workers(cfg: RenderConfig, n: int, consensus: dict):
     args = (cfg.backend, cfg.params, str(cfg.priors), consensus)
     with _WorkerEnv():
         if cfg.backend == "raycast":
-            _prestart(cfg)
+            prestart(cfg.backend, cfg.workers)
             return OrderedWorkers(n, "forkserver", _init_worker, args, _run_task)
         return OrderedWorkers(n, "spawn", _init_worker, args, _run_task)
 
@@ -430,7 +431,7 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
     t_call = time.perf_counter()
     if cfg.backend not in BACKENDS:
         raise RenderError(f"--backend {cfg.backend!r}: expected one of {', '.join(BACKENDS)}")
-    _prestart(cfg)
+    prestart(cfg.backend, cfg.workers)
     if cfg.shard_size < 1 or cfg.workers < 1 or cfg.num_shards < 1 or not 0 <= cfg.shard_index < cfg.num_shards:
         raise RenderError("need --shard-size >= 1, --workers >= 1, 0 <= --shard-index < --num-shards")
     items = plan_items(frames)

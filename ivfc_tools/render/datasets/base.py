@@ -87,6 +87,39 @@ SKIP_KINDS = ("error", "filter", "unlabelled", "fixed")
 visible), 'unlabelled' (no label source for the frame), 'fixed' (kept, but repaired; see the reason)."""
 
 
+@dataclass(frozen=True)
+class MaskStats:
+    """One instance of a frame's id mask: tight box (x1, y1, x2, y2; x2/y2 exclusive), pixels, pixels with
+    valid depth."""
+
+    box: tuple[int, int, int, int]
+    pixels: int
+    valid: int
+
+
+def mask_stats(ids: np.ndarray, candidates, valid: np.ndarray | None = None,
+               background: int = 255) -> tuple[dict[int, MaskStats], bool]:
+    """Per candidate id present in ``ids`` (h, w) its MaskStats (``valid``: (h, w) bool, e.g. depth > 0), and
+    whether the candidates cover every foreground pixel (False: the mask holds other ids).
+
+    One comparison per candidate plus row/column scans, instead of np.unique over the frame (4 ms).
+    """
+    out, covered = {}, 0
+    for i in candidates:
+        m = ids == i
+        rows = np.flatnonzero(m.any(1))
+        if len(rows) == 0:
+            continue
+        cols = np.flatnonzero(m.any(0))
+        y1, y2, x1, x2 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        sub = m[y1:y2, x1:x2]
+        n = int(np.count_nonzero(sub))
+        nv = n if valid is None else int(np.count_nonzero(sub & valid[y1:y2, x1:x2]))
+        out[int(i)] = MaskStats((x1, y1, x2, y2), n, nv)
+        covered += n
+    return out, covered == int(np.count_nonzero(ids != background))
+
+
 class Skip(tuple):
     """(path, reason) of something dropped or repaired, with ``kind`` in SKIP_KINDS; unpacks as a 2-tuple."""
 
@@ -151,25 +184,61 @@ class Dataset(ABC):
         has no labels; raises ``io.DatasetError`` for a broken frame."""
         return self._load(name)
 
-    def frames(self, progress: bool = False) -> "Iterator[Frame]":
-        """Yield every usable frame; a broken frame is skipped and recorded in ``skipped`` (reset per pass)."""
-        from tqdm import tqdm
+    def frames(self, progress: bool = False, verify_color: bool = False, workers: int = 1,
+               method: str = "fork") -> "Iterator[Frame]":
+        """Yield every usable frame in order; a broken frame is skipped and recorded in ``skipped`` (reset per
+        pass).
 
-        from .io import DatasetError
+        Readers take only the colour image's size from its header (decoding it is the renderer's job, which
+        reports a corrupt one); ``verify_color`` decodes it here too (``ivfc datasets check``). ``workers`` > 1
+        loads frames in that many processes (the same frames, skips and order), forked by default: they start
+        at once, and the readers use only numpy, Pillow and libspng, which hold no thread pools a fork could
+        break ('forkserver' or 'spawn' also work, slower to start).
+        """
+        from tqdm import tqdm
 
         self.skipped = []
         names = self.list_frames()
-        for name in tqdm(names, desc=f"{self.name} {self.split}", unit="frame", disable=not progress):
+        bar = tqdm(total=len(names), desc=f"{self.name} {self.split}", unit="frame", disable=not progress)
+        if workers > 1 and len(names) > _FRAME_CHUNK:
+            from ..workers import OrderedWorkers, WorkerError
+
+            chunks = [names[i:i + _FRAME_CHUNK] for i in range(0, len(names), _FRAME_CHUNK)]
+            pool = OrderedWorkers(min(workers, len(chunks)), method, _init_loader, (self, verify_color),
+                                  _load_chunk)
             try:
-                fr = self._load(name)
-            except DatasetError as e:
-                self._skip(e.path, e.problem, "error")
-                continue
-            except Exception as e:  # a reader bug or unforeseen input: skip the frame, loudly, never die halfway
-                self._skip(self.root / name, f"unexpected {type(e).__name__}: {e}", "error")
-                continue
-            if fr is not None:
-                yield fr
+                for got, skips in pool.imap(chunks):
+                    self.skipped += skips
+                    bar.update(len(got))
+                    yield from (fr for fr in got if fr is not None)
+            except WorkerError as e:
+                from .io import DatasetError
+
+                raise DatasetError(self.root, f"frame loading failed: {e}") from None
+            finally:
+                pool.close()
+        else:
+            for name in names:
+                fr = self._load_checked(name, verify_color)
+                bar.update(1)
+                if fr is not None:
+                    yield fr
+        bar.close()
+
+    def _load_checked(self, name: str, verify_color: bool) -> Frame | None:
+        """:meth:`_load` with every failure recorded in ``skipped`` (None then)."""
+        from .io import DatasetError, read_color
+
+        try:
+            fr = self._load(name)
+            if fr is not None and verify_color:
+                read_color(fr.color_path)
+            return fr
+        except DatasetError as e:
+            self._skip(e.path, e.problem, "error")
+        except Exception as e:  # a reader bug or unforeseen input: skip the frame, loudly, never die halfway
+            self._skip(self.root / name, f"unexpected {type(e).__name__}: {e}", "error")
+        return None
 
     @abstractmethod
     def _list(self):
@@ -178,3 +247,20 @@ class Dataset(ABC):
     @abstractmethod
     def _load(self, name: str) -> Frame | None:
         """One frame by name (None if dropped by a filter); raises io.DatasetError for a broken one."""
+
+
+_FRAME_CHUNK = 16
+"""Frames per task of a parallel frames() pass."""
+_LOADER: tuple | None = None
+
+
+def _init_loader(ds: Dataset, verify_color: bool) -> None:
+    global _LOADER
+    _LOADER = (ds, verify_color)
+
+
+def _load_chunk(names: list[str]) -> tuple[list, list]:
+    """([Frame | None] per name, the skips they recorded) in a loader process."""
+    ds, verify = _LOADER
+    ds.skipped = []
+    return [ds._load_checked(n, verify) for n in names], list(ds.skipped)

@@ -36,7 +36,7 @@ def check_split(name: str, root, split: str, progress: bool = False, **opts) -> 
     try:
         ds = open_dataset(name, root, split, **opts)
         rep.listed = len(ds)
-        for fr in ds.frames(progress=progress):
+        for fr in ds.frames(progress=progress, verify_color=True):
             rep.frames += 1
             rep.sources[fr.label_source] += 1
             for inst in fr.instances:

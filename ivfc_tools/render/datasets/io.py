@@ -32,16 +32,38 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _SPNG_COLOR_TYPES = {0: 1, 2: 3, 6: 4}  # PNG colour type -> channels libspng decodes as-is (grey, RGB, RGBA)
 
 
-def _decode_png8(path: Path, data: bytes) -> np.ndarray | None:
-    """An 8-bit grey/RGB/RGBA PNG -> (h, w[, c]) uint8 by libspng (pyspng), else None (other PNGs go to Pillow).
+def image_size(path) -> tuple[int, int]:
+    """(width, height) of an image file from its header only (no decoding); DatasetError if unreadable."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(29)
+    except FileNotFoundError:
+        raise DatasetError(path, "missing file") from None
+    except OSError as e:
+        raise DatasetError(path, f"cannot read ({e.strerror or e})") from None
+    if len(head) >= 24 and head[:8] == _PNG_MAGIC and head[12:16] == b"IHDR":
+        w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        if w > 0 and h > 0:
+            return w, h
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, SyntaxError, ValueError) as e:
+        raise DatasetError(path, f"unreadable image ({e})") from None
 
-    libspng decodes the frames 1.5x (colour) to 6x (masks) faster than Pillow. Truncated or corrupt data
-    (bad CRC, short stream) raises DatasetError, as Pillow's path does.
+
+def _decode_png8(path: Path, data: bytes) -> np.ndarray | None:
+    """An 8-bit grey/RGB/RGBA or a 16-bit grey PNG -> (h, w[, c]) uint8/uint16 by libspng (pyspng), else None
+    (other PNGs go to Pillow).
+
+    libspng decodes the frames 1.5x (colour) to 6x (masks) faster than Pillow, 16-bit depth 1.25x. Truncated
+    or corrupt data (bad CRC, short stream) raises DatasetError, as Pillow's path does.
     """
     if len(data) < 29 or data[:8] != _PNG_MAGIC or data[12:16] != b"IHDR":
         return None
     depth, ctype, interlace = data[24], data[25], data[28]
-    if depth != 8 or ctype not in _SPNG_COLOR_TYPES or interlace != 0:
+    if not ((depth == 8 and ctype in _SPNG_COLOR_TYPES) or (depth == 16 and ctype == 0)) or interlace != 0:
         return None
     try:
         import pyspng
@@ -51,6 +73,8 @@ def _decode_png8(path: Path, data: bytes) -> np.ndarray | None:
         a = pyspng.load(data)
     except (RuntimeError, ValueError) as e:
         raise DatasetError(path, f"unreadable image ({e})") from None
+    if depth == 16 and a.ndim == 3 and a.shape[2] == 2:  # pyspng 0.1 gives 16-bit grey as grey + opaque alpha
+        a = np.ascontiguousarray(a[..., 0])
     return a[..., 0] if a.ndim == 3 and a.shape[2] == 1 else a
 
 

@@ -30,8 +30,8 @@ import numpy as np
 from ... import conventions as cv
 from . import derive as dv
 from . import labels as lb
-from .base import Dataset, Frame, Instance
-from .io import DatasetError, read_color, read_coord, read_depth, read_extents_txt, read_mask, read_meta
+from .base import Dataset, Frame, Instance, mask_stats
+from .io import DatasetError, image_size, read_coord, read_depth, read_extents_txt, read_mask, read_meta
 
 MAX_BOX_W, MAX_BOX_H = 600, 440
 """SPD drops an image if any instance box is larger (pixels)."""
@@ -140,19 +140,16 @@ class NocsDataset(Dataset):
                     raise DatasetError(P["meta"], f"instance {inst}: unknown category synset {synset}")
                 if cv.CLASS_IDS[cv.CATEGORY_OF_SYNSET[synset]] != cls:
                     raise DatasetError(P["meta"], f"instance {inst}: synset {synset} is not class {cls}")
-        color = read_color(P["color"])
+        w, h = image_size(P["color"])  # header only: the colour is decoded where it is used (render, check)
         depth = read_depth(P["depth"])
         ids = read_mask(P["mask"])
-        h, w = color.shape[:2]
         for k, a in (("depth", depth), ("mask", ids)):
             if a.shape != (h, w):
                 raise DatasetError(P[k], f"shape {a.shape} differs from the colour image {(h, w)}")
-        present = set(np.unique(ids).tolist()) - {cv.MASK_BACKGROUND}
-        unknown = sorted(present - set(meta))
-        if unknown:
-            raise DatasetError(P["mask"], f"mask ids {unknown} absent from {P['meta'].name}")
+        stats = _mask_stats(P, meta, ids, depth)
+        present = set(stats)
 
-        lab, source = self._labels(name, P, meta, ids, depth)
+        lab, source = self._labels(name, P, meta, ids, depth, stats)
         if lab is None:
             return None
         for inst in sorted(set(i for i in meta if meta[i][1] != 0) - present):
@@ -162,7 +159,7 @@ class NocsDataset(Dataset):
         mug_framed = bool(lab.get("mug_meta_applied", self.labels_in_mug_frame if source == "label" else False))
         instances = []
         for i in range(len(lab["class_ids"])):
-            inst = self._instance(name, P, meta, lab, i, ids, depth, mug_framed)
+            inst = self._instance(name, P, meta, lab, i, stats, mug_framed)
             if inst is not None:
                 instances.append(inst)
         for inst in instances:
@@ -175,7 +172,7 @@ class NocsDataset(Dataset):
                      mask_path=P["mask"], K=self.spec.K.copy(), width=w, height=h, instances=instances,
                      coord_path=P["coord"] if P["coord"].is_file() else None, label_source=source)
 
-    def _labels(self, name, P, meta, ids, depth) -> tuple[dict | None, str]:
+    def _labels(self, name, P, meta, ids, depth, stats) -> tuple[dict | None, str]:
         """The frame's label dict and its source, following the source order of the module docstring."""
         if P["label"].is_file():
             return lb.read_label(P["label"]), "label"
@@ -183,12 +180,12 @@ class NocsDataset(Dataset):
         if gp is not None:
             if not gp.is_file():
                 raise DatasetError(gp, "missing gts file (and no _label.pkl)")
-            return self._from_gts(P, meta, ids, lb.read_gts(gp)), "gts"
+            return self._from_gts(P, meta, stats, lb.read_gts(gp)), "gts"
         cp = self.cache_path(name)
         if cp is not None and cp.is_file():
             return lb.read_label(cp), "cache"
         if self.derive:
-            lab = self.derive_label(name, P, meta, ids, depth)
+            lab = self.derive_label(name, P, meta, ids, depth, stats)
             if cp is not None:
                 lb.write_label(cp, lab)
             return lab, "derived"
@@ -196,15 +193,15 @@ class NocsDataset(Dataset):
                    "(run `ivfc datasets labels --derive`)", "unlabelled")
         return None, ""
 
-    def _visible(self, meta, ids) -> list[int]:
-        """Annotated (class != 0) instance ids of the meta present in the mask, sorted."""
-        present = set(np.unique(ids).tolist())
-        return [i for i in sorted(meta) if meta[i][1] != 0 and i in present]
+    @staticmethod
+    def _visible(meta, stats) -> list[int]:
+        """Annotated (class != 0) instance ids of the meta present in the mask (``stats``), sorted."""
+        return [i for i in sorted(meta) if meta[i][1] != 0 and i in stats]
 
-    def _from_gts(self, P, meta, ids, gts) -> dict:
-        vis = self._visible(meta, ids)
+    def _from_gts(self, P, meta, stats, gts) -> dict:
+        vis = self._visible(meta, stats)
         cls = [meta[i][1] for i in vis]
-        boxes = [cv.bbox_xyxy_to_yxyx(cv.mask_bbox_xyxy(ids == i)) for i in vis]
+        boxes = [cv.bbox_xyxy_to_yxyx(stats[i].box) for i in vis]
         match = lb.match_gts(cls, boxes, gts)
         keep, skipped = [], []
         for k, j in enumerate(match):
@@ -218,13 +215,13 @@ class NocsDataset(Dataset):
                              handle_visibility=[gts["handle_visibility"][match[k]] for k in keep],
                              label_source="gts", mug_meta_applied=False, skipped=skipped)
 
-    def derive_label(self, name, P, meta, ids, depth) -> dict:
+    def derive_label(self, name, P, meta, ids, depth, stats) -> dict:
         """Derive the poses of all visible annotated instances (label dict in SPD format, raw or mug frame)."""
         coord = read_coord(P["coord"])
         if coord.shape[:2] != ids.shape:
             raise DatasetError(P["coord"], f"shape {coord.shape[:2]} differs from the mask {ids.shape}")
         rows, skipped = [], []
-        for i in self._visible(meta, ids):
+        for i in self._visible(meta, stats):
             fixed = None
             if self.spec.model_kind == "real":  # metric model: s is its diagonal, fit R, t only (SPD uses PnP)
                 _, epath = self.spec.model_files(self.root, self.split, meta[i][3], meta[i][2])
@@ -245,7 +242,7 @@ class NocsDataset(Dataset):
                     skipped.append((i, f"mug {model} not in mug_meta", "error"))
                     continue
                 s, R, t = lb.apply_mug_meta(s, R, t, *self.mug_meta[model])
-            box = cv.bbox_xyxy_to_yxyx(cv.mask_bbox_xyxy(ids == i))
+            box = cv.bbox_xyxy_to_yxyx(stats[i].box)
             rows.append((cls, i, model, box, s, R, t, al.rms_m, al.inlier_fraction))
         cols = list(zip(*rows)) if rows else [()] * 9
         return lb.make_label(cols[0], cols[1], cols[2], cols[3], cols[4], cols[5], cols[6],
@@ -259,7 +256,7 @@ class NocsDataset(Dataset):
             self._extents[extents_path] = e / np.linalg.norm(e)
         return self._extents[extents_path]
 
-    def _instance(self, name, P, meta, lab, i, ids, depth, mug_framed) -> Instance | None:
+    def _instance(self, name, P, meta, lab, i, stats, mug_framed) -> Instance | None:
         inst_id = int(lab["instance_ids"][i])
         where = f"{P['mask']}#{inst_id}"
         cls = int(lab["class_ids"][i])
@@ -269,11 +266,9 @@ class NocsDataset(Dataset):
         if meta[inst_id][1] != cls:
             self._skip(where, f"label class {cls} != {P['meta'].name} class {meta[inst_id][1]}")
             return None
-        sel = ids == inst_id
-        box = cv.mask_bbox_xyxy(sel)
-        if box is None:  # already reported by _load (in the meta, absent from the mask)
+        if inst_id not in stats:  # already reported by _load (in the meta, absent from the mask)
             return None
-        n_valid = int((sel & (depth > 0)).sum())
+        box, n_valid = stats[inst_id].box, stats[inst_id].valid
         if n_valid < MIN_DEPTH_PIXELS:
             self._skip(where, f"{n_valid} pixels with valid depth (< {MIN_DEPTH_PIXELS}, SPD filter)", "filter")
             return None
@@ -310,6 +305,16 @@ class NocsDataset(Dataset):
                         visible_pixels=n_valid)
 
 
+def _mask_stats(P, meta, ids, depth) -> dict:
+    """base.mask_stats of the meta's instances (valid = depth > 0); DatasetError if the mask holds ids the
+    meta does not list."""
+    stats, covered = mask_stats(ids, sorted(meta), depth > 0, cv.MASK_BACKGROUND)
+    if not covered:
+        unknown = sorted(set(np.unique(ids).tolist()) - {cv.MASK_BACKGROUND} - set(meta))
+        raise DatasetError(P["mask"], f"mask ids {unknown} absent from {P['meta'].name}")
+    return stats
+
+
 def _cache_one(ds: NocsDataset, name: str) -> tuple[str, list]:
     """Label one frame into the cache -> (outcome, [Skip]); see :func:`cache_labels`."""
     from .base import Skip
@@ -324,15 +329,14 @@ def _cache_one(ds: NocsDataset, name: str) -> tuple[str, list]:
         meta = {m[0]: m for m in read_meta(P["meta"])}
         ids = read_mask(P["mask"])
         depth = read_depth(P["depth"])
-        present = set(np.unique(ids).tolist()) - {cv.MASK_BACKGROUND}
-        unknown = sorted(present - set(meta))
-        if unknown:
-            raise DatasetError(P["mask"], f"mask ids {unknown} absent from {P['meta'].name}")
+        if depth.shape != ids.shape:
+            raise DatasetError(P["depth"], f"shape {depth.shape} differs from the mask {ids.shape}")
+        stats = _mask_stats(P, meta, ids, depth)
         gp = ds.gts_path(name)
         if gp is not None and gp.is_file():
-            lab = ds._from_gts(P, meta, ids, lb.read_gts(gp))
+            lab = ds._from_gts(P, meta, stats, lb.read_gts(gp))
         elif ds.derive:
-            lab = ds.derive_label(name, P, meta, ids, depth)
+            lab = ds.derive_label(name, P, meta, ids, depth, stats)
         else:
             return "unlabelled", [Skip(ds.split_dir / name, "no gts and derive is off", "unlabelled")]
     except DatasetError as e:

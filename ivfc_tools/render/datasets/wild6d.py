@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from ... import conventions as cv
-from .base import Dataset, Frame, Instance
-from .io import DatasetError, read_color, read_depth, read_json, read_lines, read_mask, read_pkl
+from .base import Dataset, Frame, Instance, mask_stats
+from .io import DatasetError, image_size, read_depth, read_json, read_lines, read_mask, read_pkl
 from .nocs import MIN_DEPTH_PIXELS
 
 MIRROR_Z = np.diag([1.0, 1.0, -1.0])
@@ -125,10 +125,9 @@ class Wild6DDataset(Dataset):
             raise DatasetError(P["annotation"], f"frame {idx}: malformed annotation ({e})") from None
         if cls not in cv.CATEGORY_OF_ID or cv.category_of(cls) != cat:
             raise DatasetError(P["annotation"], f"frame {idx}: class id {cls} is not category {cat}")
-        color = read_color(P["color"])
+        w, h = image_size(P["color"])  # header only: the colour is decoded where it is used (render, check)
         ids = read_mask(P["mask"], "binary")
         depth = read_depth(P["depth"])
-        h, w = color.shape[:2]
         for k, arr in (("mask", ids), ("depth", depth)):
             if arr.shape != (h, w):
                 raise DatasetError(P[k], f"shape {arr.shape} differs from the colour image {(h, w)}")
@@ -140,13 +139,12 @@ class Wild6DDataset(Dataset):
             self._skip(P["annotation"], f"frame {idx}: det(rotation) = -1, fixed by R diag(1,1,-1)", "fixed")
         s = float(np.linalg.norm(size_m))
         where = f"{P['mask']}#1"
-        sel = ids == 1
-        box = cv.mask_bbox_xyxy(sel)
+        st = mask_stats(ids, [1], depth > 0, cv.MASK_BACKGROUND)[0].get(1)
         instances = []
-        if box is None:
+        if st is None:
             self._skip(where, "object not visible in the mask", "filter")
         else:
-            n_valid = int((sel & (depth > 0)).sum())
+            box, n_valid = st.box, st.valid
             if n_valid < MIN_DEPTH_PIXELS:
                 self._skip(where, f"{n_valid} pixels with valid depth (< {MIN_DEPTH_PIXELS}, SPD filter)", "filter")
             else:
