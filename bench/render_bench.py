@@ -4,24 +4,25 @@ each --workers value, on ivfc synth data at the render defaults (map 128, rgb 25
     .venv/bin/python bench/render_bench.py [--data DIR] [--priors DIR] [--dataset real275|camera25]
                                            [--instances 3000] [--workers 1,2]
 
---data: an ``ivfc synth`` output (made with ``--scale tiny --layouts <dataset>`` into a temp dir if omitted);
-its frames are repeated (each copy re-reads and re-decodes its images) until --instances instances.
---priors: an ``ivfc build-prior`` output; if omitted, consensus meshes are built from the SPD priors in
-ivfc_tools/data (SPD's priors) with ivfc_tools.prior.consensus (Poisson depth 8, like build-prior).
+--data: an ``ivfc synth`` output (made with ``--scale tiny --layouts <dataset>`` into a temp dir if omitted).
+Its split is replicated (a tree of symlinks to its scene folders, under new names) until it holds
+--instances instances, and rendered the way ``ivfc render`` does it: the dataset reader's pass over the split
+(``Dataset.frames(workers=N)``), then ``run_render``. --priors: an ``ivfc build-prior`` output; if omitted,
+consensus meshes are built from the SPD priors in ivfc_tools/data (Poisson depth 8, like build-prior).
 
-Columns: ``inst/s`` the end-to-end wall rate (everything: planning, priors, worker start-up, the last shard's
-fsync); ``start s`` the seconds until the first frame came back (mostly importing open3d and trimesh, once);
-``steady`` the rate from then on, which a split of any size approaches. ``CPU ms/inst``: per instance, the
-workers' read (PNG decode), mesh (loading meshes into a worker's cache, once per mesh and worker), render
-(maps + RGB crop) and encode (EXR + PNG + JSON), summed over workers (process_time, GL driver threads
-included), then ``main``: all CPU of the main process (receiving, tar, sha256, writing; with one worker it also
-renders), and ``total``: workers + main (the workers' start-up imports, in their fork server, not included).
-On 2 cores the steady rate is bounded by 2 / (total CPU per instance).
+Columns: ``reading s`` the reader pass (labels, mask and depth for SPD's filters; the colour only sized);
+``render inst/s`` run_render's end-to-end wall rate (planning, priors, worker start-up, the last shard's
+fsync), ``start s`` its seconds until the first frame came back, ``steady`` its rate from then on, which a
+split of any size approaches; ``all inst/s`` reading + rendering, what ``ivfc render`` gives.
+``CPU ms/inst``: per instance, the render workers' read (PNG decode), mesh (loading meshes into a worker's
+cache, once per mesh and worker), render (maps + RGB crop) and encode (EXR + PNG + JSON), summed over workers
+(process_time, GL driver threads included), then ``main``: all CPU of the main process during run_render
+(receiving, tar, sha256, writing; with one worker it also renders), and ``total``: workers + main. On 2 cores
+the steady rate is bounded by 2 / (total CPU per instance).
 """
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import subprocess
 import sys
@@ -48,6 +49,34 @@ def make_priors(out: Path) -> Path:
     return out
 
 
+def replicate(data: Path, out: Path, dataset: str, split: str, instances: int) -> tuple[Path, int, int]:
+    """A dataset root under ``out`` whose split holds copies (symlinks, new names) of the split's scene folders
+    of ``data`` until >= ``instances`` instances: (root, frames, instances)."""
+    from ivfc_tools.render.datasets import open_dataset
+
+    sub = {"real275": "Real", "camera25": "CAMERA"}[dataset]
+    src = data / sub / split
+    scenes = sorted(p for p in src.iterdir() if p.is_dir())
+    per_scene = {}
+    for f in open_dataset(dataset, data, split).frames():
+        top = f.frame.split("/")[0]
+        per_scene[top] = per_scene.get(top, 0) + len(f.instances)
+    dst = out / sub / split
+    dst.mkdir(parents=True)
+    for name in ("obj_models", "gts"):
+        if (data / name).exists():
+            (out / name).symlink_to((data / name).resolve())
+    n = frames = k = 0
+    while n < instances:
+        sc = scenes[k % len(scenes)]
+        new = f"scene_{k + 1}" if dataset == "real275" else f"{k:05d}"
+        (dst / new).symlink_to(sc.resolve())
+        n += per_scene.get(sc.name, 0)
+        frames += sum(1 for _ in sc.glob("*_color.png"))
+        k += 1
+    return out, frames, n
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data")
@@ -64,7 +93,7 @@ def main() -> None:
 
     from ivfc_tools.render.datasets import open_dataset
     from ivfc_tools.render.maps import MapParams
-    from ivfc_tools.render.pipeline import RenderConfig, run_render
+    from ivfc_tools.render.pipeline import RenderConfig, prestart, run_render
 
     tmp = Path(tempfile.mkdtemp(prefix="ivfc_render_bench_"))
     data = Path(args.data) if args.data else tmp / "synth"
@@ -72,25 +101,18 @@ def main() -> None:
         subprocess.run([sys.executable, "-m", "ivfc_tools.cli", "synth", "--out", str(data), "--scale", "tiny",
                         "--layouts", args.dataset], check=True, cwd=REPO)
     priors = Path(args.priors) if args.priors else make_priors(tmp / "PRIORS")
-    base = list(open_dataset(args.dataset, data, args.split).frames())
-    per = sum(len(f.instances) for f in base)
-    frames, r = [], 0
-    while sum(len(f.instances) for f in frames) < args.instances:
-        for f in base:
-            g = copy.copy(f)
-            g.frame = f"rep{r:04d}/{f.frame}"
-            frames.append(g)
-        r += 1
-    n = sum(len(f.instances) for f in frames)
-    print(f"data {data} {args.dataset}/{args.split} ({len(base)} frames, {per} instances) x{r} = {n} instances; "
-          f"priors {priors}")
+    root, n_frames, n = replicate(data, tmp / "data", args.dataset, args.split, args.instances)
+    print(f"data {data} {args.dataset}/{args.split} replicated to {n_frames} frames, {n} instances; priors {priors}")
     print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
-    print(f"{'workers':>7} {'inst/s':>7} {'wall s':>7} {'start s':>7} {'steady':>7} | CPU ms/inst: "
-          f"{'read':>5} {'mesh':>5} {'render':>6} {'encode':>6} {'main':>5} {'total':>6}")
+    print(f"{'workers':>7} {'reading s':>9} {'render inst/s':>13} {'start s':>7} {'steady':>7} {'all inst/s':>10} | "
+          f"CPU ms/inst: {'read':>5} {'mesh':>5} {'render':>6} {'encode':>6} {'main':>5} {'total':>6}")
     for w in [int(x) for x in args.workers.split(",")]:
-        cfg = RenderConfig(dataset=args.dataset, split=args.split, root=str(data), priors=priors,
+        cfg = RenderConfig(dataset=args.dataset, split=args.split, root=str(root), priors=priors,
                            out=tmp / f"out_w{w}", backend=args.backend, workers=w,
                            params=MapParams(half=args.half), shard_size=1000, progress=False)
+        t_read = time.perf_counter()
+        prestart(args.backend, w)  # as ivfc render: the render workers' imports overlap the reading
+        frames = list(open_dataset(args.dataset, root, args.split).frames(workers=w))
         c0, t0 = time.process_time(), time.perf_counter()
         res = run_render(frames, cfg)
         wall = time.perf_counter() - t0
@@ -99,9 +121,9 @@ def main() -> None:
         tc = {s: 1e3 * v / k for s, v in res.cpu.items()}
         # one worker renders in the main process; more are separate processes (forked by a fork server)
         total = main_cpu if w == 1 else main_cpu + sum(tc[s] for s in ("read", "mesh", "render", "encode"))
-        print(f"{w:>7} {res.samples / wall:>7.1f} {wall:>7.2f} {res.startup:>7.2f} {res.steady:>7.1f} | {'':12s}"
-              f"{tc['read']:>5.2f} {tc['mesh']:>5.2f} {tc['render']:>6.2f} {tc['encode']:>6.2f} {main_cpu:>5.2f}"
-              f" {total:>6.2f}")
+        print(f"{w:>7} {t0 - t_read:>9.2f} {res.samples / wall:>13.1f} {res.startup:>7.2f} {res.steady:>7.1f} "
+              f"{res.samples / (time.perf_counter() - t_read):>10.1f} | {'':12s}{tc['read']:>5.2f} {tc['mesh']:>5.2f} "
+              f"{tc['render']:>6.2f} {tc['encode']:>6.2f} {main_cpu:>5.2f} {total:>6.2f}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     print(f"outputs in {tmp}")
 
