@@ -4,9 +4,9 @@ Order and partition
 -------------------
 Items (one per annotated instance) are sorted by sample key; item i belongs to shard i // shard_size, so shard
 contents never depend on skips, workers or partitions. ``num_shards K, shard_index I`` renders the shards j with
-j % K == I. Workers (spawned processes, each with one backend and a mesh cache) render + encode whole frames
-(images decoded once per frame); the main process receives results in item order and streams them into the
-shard, so the bytes are identical for any number of workers.
+j % K == I. Workers (processes of workers.OrderedWorkers, see :func:`_start_workers`, each with one backend and
+a mesh cache) render + encode whole frames (images decoded once per frame); the main process receives results
+in item order and streams them into the shard, so the bytes are identical for any number of workers.
 
 State on disk (OUT)
 -------------------
@@ -310,7 +310,7 @@ class _WorkerEnv:
 def prestart(backend: str, workers: int) -> None:
     """Start the raycast workers' fork server now, so that its imports overlap what this process does
     meanwhile (reading the dataset, planning, loading the priors); a no-op for GL backends and single-process
-    runs. ``Dataset.frames(workers=N)`` forks its loaders from the same server."""
+    runs."""
     if backend != "raycast" or workers < 2:
         return
     import multiprocessing as mp
@@ -324,10 +324,10 @@ def prestart(backend: str, workers: int) -> None:
 def _start_workers(cfg: RenderConfig, n: int, consensus: dict):
     """n worker processes (workers.OrderedWorkers), each with the consensus meshes loaded here.
 
-    raycast: forked from a fork server (a clean process that imported open3d & co once, :func:`prestart`): ready at
-    once, and safe whatever threads this process has started (forking this process itself deadlocks once
-    OpenCV or open3d ran thread pools in it). GL backends: fresh spawned interpreters (a GL driver must never be
-    forked, and each chooses its GL platform before importing OpenGL)."""
+    raycast: forked from a fork server (a clean process that imported open3d & co once, :func:`prestart`):
+    ready at once, and safe whatever threads this process has started (forking this process itself deadlocks
+    once OpenCV or open3d ran thread pools in it). GL backends: fresh spawned interpreters (a GL driver must
+    never be forked, and each chooses its GL platform before importing OpenGL)."""
     from .workers import OrderedWorkers
 
     args = (cfg.backend, cfg.params, str(cfg.priors), consensus)
