@@ -517,10 +517,11 @@ def run_render(frames, cfg: RenderConfig) -> RenderResult:
         if writer is not None:
             closing.append(closer.submit(_close_shard, out, writer, state))
         rendered = [c.result() for c in closing]
-        bar.close()
     except (ShardError, WorkerError) as e:
         raise RenderError(str(e)) from None
     finally:
+        if "bar" in locals():
+            bar.close()  # before any error message: the message is the last line
         if pool is not None:
             pool.terminate()
         closer.shutdown(wait=True)  # shards already complete are finished even when the run stops
