@@ -29,7 +29,7 @@ class DatasetError(ValueError):
 
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-_SPNG_COLOR_TYPES = {0: 1, 2: 3, 6: 4}  # PNG colour type -> channels libspng decodes as-is (grey, RGB, RGBA)
+_SPNG_COLOR_TYPES = (0, 2, 6)  # PNG colour types libspng decodes as-is here: grey, RGB, RGBA
 
 
 def image_size(path) -> tuple[int, int]:
@@ -53,7 +53,7 @@ def image_size(path) -> tuple[int, int]:
         raise DatasetError(path, f"unreadable image ({e})") from None
 
 
-def _decode_png8(path: Path, data: bytes) -> np.ndarray | None:
+def _decode_png_spng(path: Path, data: bytes) -> np.ndarray | None:
     """An 8-bit grey/RGB/RGBA or a 16-bit grey PNG -> (h, w[, c]) uint8/uint16 by libspng (pyspng), else None
     (other PNGs go to Pillow).
 
@@ -92,7 +92,8 @@ def open_image(path) -> Image.Image:
 
 
 def _open_image(path) -> np.ndarray:
-    """An image file as an array (8-bit PNGs by libspng, anything else by Pillow); DatasetError if unusable."""
+    """An image file as an array (8-bit and 16-bit grey PNGs by libspng, anything else by Pillow); DatasetError
+    if unusable."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -100,7 +101,7 @@ def _open_image(path) -> np.ndarray:
         raise DatasetError(path, "missing file") from None
     except OSError as e:
         raise DatasetError(path, f"cannot read ({e.strerror or e})") from None
-    a = _decode_png8(path, data)
+    a = _decode_png_spng(path, data)
     return np.asarray(open_image(path)) if a is None else a
 
 
