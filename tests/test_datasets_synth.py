@@ -77,12 +77,18 @@ def test_wild6d_portrait_and_proper_rotations(synth):
             assert np.isclose(np.linalg.det(inst.R), 1.0, atol=1e-6)
 
 
-@pytest.mark.parametrize("name,split,marker", [LAYOUTS[0], LAYOUTS[2]])
-def test_derived_poses_match_generator_labels(synth, tmp_path, name, split, marker):
+def _truth_and_copy_without_labels(synth, tmp_path, name, split, marker):
+    """(instances by (frame, instance id) as the label pkls give them, a copy of the data without label pkls)."""
     root = _find(synth, marker)
     truth = {(f.frame, i.instance_id): i for f in open_dataset(name, root, split).frames() for i in f.instances}
     copy = tmp_path / "data"
     shutil.copytree(root, copy, ignore=shutil.ignore_patterns("*_label.pkl", "test_set"))
+    return truth, copy
+
+
+@pytest.mark.parametrize("name,split,marker", [LAYOUTS[0], LAYOUTS[2]])
+def test_derived_poses_match_generator_labels(synth, tmp_path, name, split, marker):
+    truth, copy = _truth_and_copy_without_labels(synth, tmp_path, name, split, marker)
     errs = []
     for fr in open_dataset(name, copy, split, derive=True, cache_dir=tmp_path / "cache").frames():
         for inst in fr.instances:
@@ -102,10 +108,7 @@ def test_derived_poses_match_generator_labels(synth, tmp_path, name, split, mark
 @pytest.mark.parametrize("name,split,marker", [LAYOUTS[1], LAYOUTS[3]])
 def test_gts_matching_reproduces_the_labels(synth, tmp_path, name, split, marker):
     """With the label pkls removed, poses come from gts matched to the mask instances: same as the labels."""
-    root = _find(synth, marker)
-    truth = {(f.frame, i.instance_id): i for f in open_dataset(name, root, split).frames() for i in f.instances}
-    copy = tmp_path / "data"
-    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("*_label.pkl", "test_set"))
+    truth, copy = _truth_and_copy_without_labels(synth, tmp_path, name, split, marker)
     got = {(f.frame, i.instance_id): i for f in open_dataset(name, copy, split).frames() for i in f.instances
            if f.label_source == "gts"}
     assert got.keys() == truth.keys()

@@ -43,14 +43,6 @@ class PosedRays:
             self._obj_dirs = (row[:, :, None] + col[:, None, :]).reshape(3, -1)
         return self._obj_dirs
 
-    def obj_dirs_at(self, idx: np.ndarray) -> np.ndarray:
-        """(n, 3) float64 object-frame directions (see obj_dirs) of the flat pixel indices idx."""
-        D = self.obj_dirs
-        out = np.empty((len(idx), 3))
-        for k in range(3):
-            np.take(D[k], idx, out=out[:, k])
-        return out
-
     @property
     def obj_origin(self) -> np.ndarray:
         """(3,) float64 the camera centre in the object's NOCS frame, -R^T t / s: p(λ) = obj_origin + λ obj_dirs."""
