@@ -52,7 +52,7 @@ def make_priors(out: Path) -> Path:
 def replicate(data: Path, out: Path, dataset: str, split: str, instances: int) -> tuple[Path, int, int]:
     """A dataset root under ``out`` whose split holds copies (symlinks, new names) of the split's scene folders
     of ``data`` until >= ``instances`` instances: (root, frames, instances)."""
-    from ivfc_tools.render.datasets import open_dataset
+    from ivfc_tools.datasets import open_dataset
 
     sub = {"real275": "Real", "camera25": "CAMERA"}[dataset]
     src = data / sub / split
@@ -91,7 +91,7 @@ def main() -> None:
     args.split = args.split or ("test" if args.dataset == "real275" else "val")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-    from ivfc_tools.render.datasets import open_dataset
+    from ivfc_tools.datasets import open_dataset
     from ivfc_tools.render.maps import MapParams
     from ivfc_tools.render.pipeline import RenderConfig, prestart, run_render
 

@@ -11,12 +11,13 @@ import importlib
 import click
 
 from . import __version__
+from .errors import IvfcError, one_line
 
 # command name -> (module, attribute), in pipeline order.
 _COMMANDS = {
     "synth": ("ivfc_tools.synth.cli", "synth"),
     "build-prior": ("ivfc_tools.prior.cli", "build_prior"),
-    "datasets": ("ivfc_tools.render.datasets.cli", "datasets"),
+    "datasets": ("ivfc_tools.datasets.cli", "datasets"),
     "render": ("ivfc_tools.render.cli", "render"),
     "inspect": ("ivfc_tools.render.cli", "inspect"),
     "preview": ("ivfc_tools.render.cli", "preview"),
@@ -39,6 +40,13 @@ class _LazyGroup(click.Group):
             return None
         module, attr = _COMMANDS[name]
         return getattr(importlib.import_module(module), attr)
+
+    def invoke(self, ctx):
+        """Run the subcommand; any :class:`IvfcError` becomes a one-line message and exit status 1."""
+        try:
+            return super().invoke(ctx)
+        except IvfcError as e:
+            raise click.ClickException(one_line(e)) from None
 
 
 @click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})

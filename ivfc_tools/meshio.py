@@ -1,6 +1,6 @@
 """Robust loading of object models into the NOCS frame, and NOCS point sampling.
 
-Shared by ``prior`` (build-prior), ``render.datasets`` and ``render``. Every loader returns one
+Shared by ``prior`` (build-prior), ``datasets`` and ``render``. Every loader returns one
 :class:`trimesh.Trimesh` with float64 vertices, no degenerate or duplicate faces and only finite
 coordinates; a mesh that cannot be used raises :class:`MeshError` (one line: ``path: reason``).
 
@@ -22,11 +22,13 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from .errors import IvfcError
+
 KINDS = ("camera", "real", "nocs", "shapenet", "flat")
 _MIN_EXTENT = 1e-9
 
 
-class MeshError(ValueError):
+class MeshError(IvfcError, ValueError):
     """A model file that cannot be used; ``str(e)`` is one line ``path: reason``."""
 
     def __init__(self, path, reason: str):

@@ -5,12 +5,12 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-import datasets_fixtures as F
+from helpers import datasets_fixtures as F
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.datasets import open_dataset
-from ivfc_tools.render.datasets.cli import datasets as datasets_cli
-from ivfc_tools.render.datasets.derive import align_similarity, umeyama
-from ivfc_tools.render.datasets.labels import read_label
+from ivfc_tools.datasets import open_dataset
+from ivfc_tools.datasets.cli import datasets as datasets_cli
+from ivfc_tools.datasets.derive import align_similarity, umeyama
+from ivfc_tools.datasets.labels import read_label
 
 
 def _sim(seed):

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-import datasets_fixtures as F
+from helpers import datasets_fixtures as F
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.datasets import DatasetError, open_dataset
-from ivfc_tools.render.datasets import io as dio
-from ivfc_tools.render.datasets.cli import datasets as datasets_cli
+from ivfc_tools.datasets import DatasetError, open_dataset
+from ivfc_tools.datasets import io as dio
+from ivfc_tools.datasets.cli import datasets as datasets_cli
 
 
 @pytest.fixture(scope="module")
@@ -192,7 +192,7 @@ def test_broken_input_reported_file_by_file(tmp_path, monkeypatch):
     assert "mask ids [1] absent from 0003_meta.txt" == errs["0003_mask.png"]
     assert errs["0000_depth.png"] == "missing file"
     # loading in worker processes: the same frames, the same skips, the same order
-    from ivfc_tools.render.datasets import base
+    from ivfc_tools.datasets import base
 
     monkeypatch.setattr(base, "_FRAME_CHUNK", 2)  # several tasks even on this small split
     for method in ("fork", "spawn"):
@@ -259,7 +259,7 @@ def test_mask_stats_and_header_size(tmp_path):
     """base.mask_stats: boxes, pixel and valid-depth counts as the direct definitions; image_size from headers."""
     from PIL import Image
 
-    from ivfc_tools.render.datasets.base import mask_stats
+    from ivfc_tools.datasets.base import mask_stats
 
     rng = np.random.default_rng(4)
     ids = np.full((60, 80), 255, np.int32)

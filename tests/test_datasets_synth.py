@@ -15,9 +15,9 @@ import pytest
 pytest.importorskip("ivfc_tools.synth.cli")
 
 from ivfc_tools import conventions as cv  # noqa: E402
-from ivfc_tools.render.datasets import io as dio  # noqa: E402
-from ivfc_tools.render.datasets import open_dataset  # noqa: E402
-from ivfc_tools.render.datasets.check import check_split  # noqa: E402
+from ivfc_tools.datasets import io as dio  # noqa: E402
+from ivfc_tools.datasets import open_dataset  # noqa: E402
+from ivfc_tools.datasets.check import check_split  # noqa: E402
 
 
 def _find(out: Path, marker: str) -> Path:

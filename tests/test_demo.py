@@ -7,7 +7,7 @@ from click.testing import CliRunner
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.cli import main
-from ivfc_tools.render.datasets import open_dataset
+from ivfc_tools.datasets import open_dataset
 
 
 def test_demo_tiny_runs_every_stage_and_resumes(tmp_path):

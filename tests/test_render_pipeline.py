@@ -11,10 +11,10 @@ import pytest
 from click.testing import CliRunner
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.fixtures import make_scenes
+from helpers.render_fixtures import make_scenes
 from ivfc_tools.render.maps import MapParams
 from ivfc_tools.render.pipeline import RenderConfig, RenderError, run_render
-from ivfc_tools.render.shards import read_shard, sha256_file
+from ivfc_tools.shards.tars import read_shard, sha256_file
 
 PARAMS = MapParams(map_size=48, rgb_size=64)
 
@@ -53,7 +53,7 @@ def test_shards_manifest_and_webdataset(data, tmp_path):
     # the webdataset package reads the shards unmodified (EXR via our decoder)
     import webdataset as wds
 
-    from ivfc_tools.render.exr import read_exr
+    from ivfc_tools.shards.exr import read_exr
 
     def exr_decoder(key, data):
         return read_exr(data) if key.endswith(".exr") else None
@@ -203,7 +203,7 @@ def test_export_givepose_pngs(data, tmp_path):
     from PIL import Image
 
     from ivfc_tools.render.export import export_givepose, export_png_path
-    from ivfc_tools.render.fixtures import fixture_consensus
+    from helpers.render_fixtures import fixture_consensus
     from ivfc_tools.render.pipeline import Worker
     from ivfc_tools.render.raycast import RaycastBackend
 
@@ -244,7 +244,7 @@ def test_mug_meta_instances_render_the_same_physical_object(data):
     """A mug given in SPD's re-centred frame (pose and model both transformed) has the same depth as the original."""
     import copy
 
-    from ivfc_tools.render.datasets.labels import apply_mug_meta
+    from ivfc_tools.datasets.labels import apply_mug_meta
     from ivfc_tools.render.pipeline import Worker
 
     root, frames = data
@@ -270,6 +270,6 @@ def test_mug_meta_instances_render_the_same_physical_object(data):
 
 
 def read_exr_pair(members):
-    from ivfc_tools.render.exr import read_exr
+    from ivfc_tools.shards.exr import read_exr
 
     return read_exr(members[cv.MEMBER_MAPS])[0]

@@ -9,7 +9,7 @@ import trimesh
 from click.testing import CliRunner
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.shards import decode_members, read_shard
+from ivfc_tools.shards.tars import decode_members, read_shard
 
 synth_cli = pytest.importorskip("ivfc_tools.synth.cli")
 
@@ -21,7 +21,7 @@ def synth(tmp_path_factory):
     r = subprocess.run([sys.executable, "-m", "ivfc_tools.cli", "synth", "--out", str(data), "--scale", "tiny",
                         "--layouts", "real275", "--seed", "1"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
-    from ivfc_tools.render.fixtures import write_priors
+    from helpers.render_fixtures import write_priors
 
     priors = write_priors(root / "PRIORS", cv.CATEGORIES)
     return root, data, priors
@@ -31,7 +31,7 @@ def test_cli_render_on_synth_maps_are_exact(synth):
     from ivfc_tools.meshio import load_nocs_mesh
     from ivfc_tools.prior.store import load_consensus
     from ivfc_tools.render.cli import render
-    from ivfc_tools.render.datasets import open_dataset
+    from ivfc_tools.datasets import open_dataset
 
     root, data, priors = synth
     out = root / "out"
@@ -81,7 +81,7 @@ def test_cli_export_givepose_paths_and_encoding(synth, tmp_path):
     from PIL import Image
 
     from ivfc_tools.render.cli import export
-    from ivfc_tools.render.datasets import open_dataset
+    from ivfc_tools.datasets import open_dataset
 
     root, data, priors = synth
     out = tmp_path / "gp"

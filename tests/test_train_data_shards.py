@@ -12,7 +12,7 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.exr import write_exr
+from ivfc_tools.shards.exr import write_exr
 
 K = cv.REAL275_K
 MAP_SIZE, RGB_SIZE, PAD = 128, 256, 2.0

@@ -23,6 +23,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from ..errors import IvfcError
 from ..conventions import CATEGORIES
 from ..meshio import farthest_point_sampling, file_sha256
 from . import chamfer, consensus, loading, report
@@ -33,7 +34,7 @@ SPD_ORDER = CATEGORIES  # mean_points_emb.npy rows follow the NOCS class-id orde
 DEFAULT_EPOCHS = {"spd-ae": 100, "chamfer-mean": 300}
 
 
-class BuildError(ValueError):
+class BuildError(IvfcError, ValueError):
     """A bad input that stops the build; one line naming the file or option."""
 
 

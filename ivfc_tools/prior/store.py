@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from ..errors import IvfcError
 
-class PriorStoreError(FileNotFoundError):
+
+class PriorStoreError(IvfcError, FileNotFoundError):
     """A missing or unreadable priors file; ``str(e)`` is one line naming it."""
 
 

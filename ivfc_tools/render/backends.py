@@ -13,11 +13,11 @@ BACKENDS = ("egl", "osmesa", "raycast")
 
 
 class GLBackend:
-    """Depth rendering (MSAA off) + back-projection through the inverse pose, via render.core.Renderer."""
+    """Depth rendering (MSAA off) + back-projection through the inverse pose, via gl.renderer.Renderer."""
 
     def __init__(self, width: int, height: int, platform: str):
-        from .core import Renderer
-        from .gl import choose_platform
+        from ..gl.renderer import Renderer
+        from ..gl.context import choose_platform
 
         got = choose_platform(platform)
         if got != platform:
@@ -36,7 +36,7 @@ class GLBackend:
 
     def object_coords(self, key: str, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray, rays=None):
         """See the module doc; ``rays`` (a rays.PosedRays) is accepted for interface parity and unused."""
-        from .core import Posed
+        from ..gl.renderer import Posed
 
         return self.r.object_coords(Posed(key, float(s), np.asarray(R), np.asarray(t)), K)
 

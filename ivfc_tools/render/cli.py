@@ -13,7 +13,7 @@ from .backends import BACKENDS
 def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1):
     """(frames, reader skips) of a split, read by ``workers`` processes; ClickException with the reader's
     one-line message on failure."""
-    from .datasets import DatasetError, open_dataset
+    from ..datasets import DatasetError, open_dataset
 
     try:
         ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
@@ -106,9 +106,9 @@ def inspect(path, as_json):
 @click.option("--n", type=click.IntRange(1), default=16, show_default=True)
 def preview(path, out, n):
     """Contact sheet, one row per sample: RGB | NOCS | IVFC | Ball | masks."""
-    from .exr import ExrError
+    from ..shards.exr import ExrError
     from .preview import contact_sheet
-    from .shards import ShardError
+    from ..shards.tars import ShardError
 
     try:
         rows = contact_sheet(path, out, n)

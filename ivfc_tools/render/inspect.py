@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import conventions as cv
-from .exr import ExrError, read_exr, read_exr_meta
-from .shards import ShardError, read_shard, sha256_file
+from ..shards.exr import ExrError, read_exr, read_exr_meta
+from ..shards.tars import ShardError, read_shard, sha256_file
 
 
 def channel_stats(channels: dict[str, np.ndarray]) -> dict:

@@ -13,7 +13,7 @@ import numpy as np
 
 from .. import conventions as cv
 from .crop import CropBox, crop_bilinear, crop_box, crop_nearest
-from .datasets.base import Frame, Instance
+from ..datasets.base import Frame, Instance
 from .rays import PosedRays
 
 

@@ -29,19 +29,20 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import IvfcError
 from .. import conventions as cv
 from .backends import BACKENDS, make_backend
-from .datasets.base import Frame, Instance
+from ..datasets.base import Frame, Instance
 from .maps import MapParams, render_instance
-from .shards import TMP_SUFFIX, ShardError, ShardWriter, encode_sample, sha256_file
-from .workers import WorkerError
+from ..shards.tars import TMP_SUFFIX, ShardError, ShardWriter, encode_sample, sha256_file
+from ..procpool import WorkerError
 
 STATE_DIR = ".ivfc-render"
 STAGES = ("read", "mesh", "render", "encode", "write")
 """mesh: loading meshes into a worker's cache (once per mesh and worker); the rest per instance."""
 
 
-class RenderError(RuntimeError):
+class RenderError(IvfcError, RuntimeError):
     """A problem that stops the whole run; ``str(e)`` is one line naming the file or option."""
 
 
@@ -116,7 +117,7 @@ def read_frame_images(frame: Frame):
 
     Read with the dataset readers' own functions (datasets.io; DatasetError naming the file). Depth is not read.
     """
-    from .datasets.io import DatasetError, read_color, read_mask
+    from ..datasets.io import DatasetError, read_color, read_mask
 
     color = read_color(frame.color_path)
     ids = read_mask(frame.mask_path, getattr(frame, "mask_kind", "ids"))
@@ -225,7 +226,7 @@ class Worker:
     def process(self, frame: Frame, items: list[tuple[int, Instance]]):
         """Render the given (item id, instance) of one frame -> ([(item, key, members | None, reason | None)],
         timings {stage: seconds})."""
-        from .datasets.io import DatasetError
+        from ..datasets.io import DatasetError
 
         tm = _Clock()
         tm.start("read")
@@ -328,7 +329,7 @@ def _start_workers(cfg: RenderConfig, n: int, consensus: dict):
     ready at once, and safe whatever threads this process has started (forking this process itself deadlocks
     once OpenCV or open3d ran thread pools in it). GL backends: fresh spawned interpreters (a GL driver must
     never be forked, and each chooses its GL platform before importing OpenGL)."""
-    from .workers import OrderedWorkers
+    from ..procpool import OrderedWorkers
 
     args = (cfg.backend, cfg.params, str(cfg.priors), consensus)
     with _WorkerEnv():
@@ -385,7 +386,7 @@ def _versions() -> dict:
             out[p] = md.version(p)
         except md.PackageNotFoundError:
             pass
-    from .deflate import implementation
+    from ..shards.deflate import implementation
 
     out["deflate"] = implementation()  # the compressed bytes (shard sha256) depend on it
     return out

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import conventions as cv
-from .exr import read_exr
-from .shards import decode_members, read_shard
+from ..shards.exr import read_exr
+from ..shards.tars import decode_members, read_shard
 
 
 def iter_samples(path, n: int):

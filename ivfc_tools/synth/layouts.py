@@ -220,7 +220,7 @@ class Writer:
     """Renders and writes units of work (a REAL275/CAMERA25 scene, the Wild6D videos of one category)."""
 
     def __init__(self, root: Path, seed: int, sc: Scale, pools: dict, progress=None):
-        from ..render.core import Renderer
+        from ..gl.renderer import Renderer
 
         self.root, self.seed, self.sc, self.pools = Path(root), int(seed), sc, pools
         self.renderer = Renderer(*cv.NOCS_IMAGE_SIZE)

@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 
 from .. import conventions as cv
-from ..render.core import Posed, Renderer
+from ..gl.renderer import Posed, Renderer
 from . import appearance, shapes
 
 MIN_VISIBLE_PX = 150

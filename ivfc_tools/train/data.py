@@ -49,8 +49,9 @@ import torch.nn.functional as F
 from PIL import Image
 from torch.utils.data import IterableDataset, get_worker_info
 
+from ..errors import IvfcError
 from .. import conventions as cv
-from ..render.exr import read_exr
+from ..shards.exr import read_exr
 from .geometry import ego_to_allo
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -70,7 +71,7 @@ TENSOR_KEYS = ("rgb", "coord2d", "nocs", "ivfc", "ball", "mask_nocs", "mask_ivfc
 LIST_KEYS = ("key", "frame", "dataset", "index", "meta")
 
 
-class DataError(ValueError):
+class DataError(IvfcError, ValueError):
     """Unreadable or inconsistent shard data; ``str(e)`` names the shard (and sample) and the problem."""
 
 

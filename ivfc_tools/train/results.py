@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import IvfcError
+
 GT_FIELDS: dict[str, tuple] = {
     "gt_class_ids": (),
     "gt_bboxes": (4,),
@@ -39,7 +41,7 @@ REQUIRED_FIELDS: tuple[str, ...] = ("image_path", *GT_FIELDS, *PRED_FIELDS)
 _INT_FIELDS = {"gt_class_ids", "gt_handle_visibility", "pred_class_ids"}
 
 
-class ResultsError(ValueError):
+class ResultsError(IvfcError, ValueError):
     """A results pkl that cannot be read or does not follow the NOCS results format (message names the file)."""
 
 

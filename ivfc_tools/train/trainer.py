@@ -24,6 +24,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from ..errors import IvfcError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
 from .losses import compute_losses
 from .model import GIVEPose, ModelConfig
@@ -46,7 +47,7 @@ PRESETS: dict[str, dict] = {
 }
 
 
-class TrainError(ValueError):
+class TrainError(IvfcError, ValueError):
     """Unusable training options or run directory; the message is one line."""
 
 

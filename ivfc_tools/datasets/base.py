@@ -201,7 +201,7 @@ class Dataset(ABC):
         names = self.list_frames()
         bar = tqdm(total=len(names), desc=f"{self.name} {self.split}", unit="frame", disable=not progress)
         if workers > 1 and len(names) > _FRAME_CHUNK:
-            from ..workers import OrderedWorkers, WorkerError
+            from ..procpool import OrderedWorkers, WorkerError
 
             chunks = [names[i:i + _FRAME_CHUNK] for i in range(0, len(names), _FRAME_CHUNK)]
             pool = OrderedWorkers(min(workers, len(chunks)), method, _init_loader, (self, verify_color),

@@ -1,10 +1,10 @@
-"""render.workers.OrderedWorkers: results in task order whatever the timing; failures and deaths reported."""
+"""procpool.OrderedWorkers: results in task order whatever the timing; failures and deaths reported."""
 import os
 import time
 
 import pytest
 
-from ivfc_tools.render.workers import OrderedWorkers, WorkerError
+from ivfc_tools.procpool import OrderedWorkers, WorkerError
 
 _STATE = {}
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ... import conventions as cv
+from .. import conventions as cv
 from . import derive as dv
 from . import labels as lb
 from .base import Dataset, Frame, Instance, mask_stats

@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageFile
 
-from ... import conventions as cv
+from ..errors import IvfcError
+from .. import conventions as cv
 
 ImageFile.LOAD_TRUNCATED_IMAGES = False  # a truncated PNG must fail loudly, never decode half an image
 
 
-class DatasetError(ValueError):
+class DatasetError(IvfcError, ValueError):
     """A problem with one dataset file; ``str(e)`` is one line naming the file."""
 
     def __init__(self, path, problem: str):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.exr import ExrError, read_exr, read_exr_meta, write_exr
+from ivfc_tools.shards.exr import ExrError, read_exr, read_exr_meta, write_exr
 
 
 def _channels(h=24, w=20, seed=0):
@@ -96,7 +96,7 @@ def test_png_rgb_encoder_round_trips_through_pillow():
 
     from PIL import Image
 
-    from ivfc_tools.render.shards import encode_png_rgb
+    from ivfc_tools.shards.tars import encode_png_rgb
 
     rng = np.random.default_rng(5)
     for shape in ((1, 1, 3), (7, 13, 3), (64, 48, 3)):
@@ -109,7 +109,7 @@ def test_png_rgb_encoder_round_trips_through_pillow():
 def test_writer_without_zlib_ng_or_libdeflate_is_read_the_same(monkeypatch):
     """The fallbacks (libdeflate, then Python's zlib) write other compressed bytes but the same pixels; odd sizes
     give a short last block."""
-    from ivfc_tools.render import deflate, exr
+    from ivfc_tools.shards import deflate, exr
 
     ch = _channels(h=37, w=29, seed=3)
     outs = [write_exr(None, ch, META)]

@@ -4,7 +4,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from ... import conventions as cv
+from .. import conventions as cv
 from . import SPLITS, open_dataset
 from .base import Skip
 from .io import DatasetError

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
+from ..errors import IvfcError
 from .. import conventions as cv
 from .deflate import compress_maps
 
@@ -32,7 +33,7 @@ FLOAT32_ALWAYS = (cv.DEPTH_CHANNEL,)
 """Channels stored as float32 always (metric depth)."""
 
 
-class ExrError(ValueError):
+class ExrError(IvfcError, ValueError):
     """An EXR that cannot be written or read; ``str(e)`` is one line ``path: reason``."""
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ... import conventions as cv
+from .. import conventions as cv
 
 
 @dataclass

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ... import conventions as cv
+from .. import conventions as cv
 from .base import Dataset, Frame, Instance, Skip
 from .io import DatasetError
 from .labels import read_mug_meta

@@ -17,7 +17,7 @@ import numpy as np
 import trimesh
 
 from .. import conventions as cv
-from .gl import pyrender_module, set_msaa
+from .context import pyrender_module, set_msaa
 
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> OpenGL camera axes
 

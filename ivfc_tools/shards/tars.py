@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..errors import IvfcError
 from .. import conventions as cv
 from .deflate import compress
 from .exr import read_exr, write_exr
@@ -28,7 +29,7 @@ PNG_COMPRESS_LEVEL = 1
 TMP_SUFFIX = ".tmp"
 
 
-class ShardError(OSError):
+class ShardError(IvfcError, OSError):
     """A shard that cannot be written or read; ``str(e)`` is one line naming the file."""
 
 

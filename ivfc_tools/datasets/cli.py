@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from ... import conventions as cv
+from .. import conventions as cv
 
 
 def _common(f):

@@ -5,7 +5,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.core import Posed, Renderer
+from ivfc_tools.gl.renderer import Posed, Renderer
 
 K = cv.REAL275_K
 W, H = 320, 240

@@ -12,8 +12,10 @@ import multiprocessing.connection as mpc
 import signal
 import traceback
 
+from .errors import IvfcError
 
-class WorkerError(RuntimeError):
+
+class WorkerError(IvfcError, RuntimeError):
     """A worker raised (message: its exception, one line) or died."""
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ... import conventions as cv
+from .. import conventions as cv
 from .base import Dataset, Frame, Instance, mask_stats
 from .io import DatasetError, image_size, read_depth, read_json, read_lines, read_mask, read_pkl
 from .nocs import MIN_DEPTH_PIXELS

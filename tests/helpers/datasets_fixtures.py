@@ -1,7 +1,7 @@
 """Hand-made, really rendered frames in the REAL275 / CAMERA25 / Wild6D layouts, for the dataset-reader tests.
 
 Simple procedural meshes (boxes and cylinders) in the NOCS frame are posed with known (s, R, t) and rendered
-with ``ivfc_tools.render.core.Renderer``: colour, depth, instance mask and ``_coord.png`` are real renders,
+with ``ivfc_tools.gl.renderer.Renderer``: colour, depth, instance mask and ``_coord.png`` are real renders,
 the label pkls / gts / annotations hold the poses used to render. ``build()`` writes everything once per
 process (one GL context per process) and returns the root and the ground truth.
 """
@@ -108,7 +108,7 @@ class Writer:
     # --------------------------------------------------------------- frames
     def render(self, objects, K, width, height):
         """objects: [(inst_id, mesh key, s, R, t)] -> (color, depth_mm uint16, ids uint8 255 bg, coord png)."""
-        from ivfc_tools.render.core import Posed
+        from ivfc_tools.gl.renderer import Posed
 
         self.r.resize(width, height)
         posed = [Posed(key, s, R, t) for _, key, s, R, t in objects]
@@ -263,7 +263,7 @@ _BUILT: dict[str, tuple[Path, dict]] = {}
 def build() -> tuple[Path, dict]:
     """(root, truth) of the fixture dataset, written once per process into a temp dir (read-only use!)."""
     if "root" not in _BUILT:
-        from ivfc_tools.render.core import Renderer
+        from ivfc_tools.gl.renderer import Renderer
 
         tmp = Path(tempfile.mkdtemp(prefix="ivfc_ds_fixture_"))
         atexit.register(shutil.rmtree, tmp, True)

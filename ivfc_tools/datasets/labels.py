@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ... import conventions as cv
+from .. import conventions as cv
 from .io import DatasetError, read_pkl, write_pkl
 
 REQUIRED = ("class_ids", "instance_ids", "model_list", "bboxes", "scales", "rotations", "translations")

@@ -3,7 +3,7 @@
 ``make_scenes(root, n_frames, ...)`` writes per frame ``<root>/scene_1/%04d_color.png`` and ``_mask.png`` (NOCS
 layout: ids in the R channel, 255 background) for a few posed primitive models (``<root>/models/*.obj``, NOCS
 frame), plus ``<root>/PRIORS/<category>/consensus.obj`` (a different shape per category), and returns the
-:class:`~ivfc_tools.render.datasets.base.Frame` list a dataset reader would yield.
+:class:`~ivfc_tools.datasets.base.Frame` list a dataset reader would yield.
 """
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ import trimesh
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from .. import conventions as cv
-from ..meshio import normalize_to_nocs
-from .datasets.base import Frame, Instance
+from ivfc_tools import conventions as cv
+from ivfc_tools.meshio import normalize_to_nocs
+from ivfc_tools.datasets.base import Frame, Instance
 
 FIXTURE_CATEGORIES = ("bowl", "can", "mug")
 
@@ -61,7 +61,7 @@ def write_priors(priors: Path, categories=FIXTURE_CATEGORIES) -> Path:
 def make_scenes(root, n_frames: int = 4, per_frame: int = 3, seed: int = 0, width: int = 320, height: int = 240,
                 dataset: str = "real275", split: str = "test") -> list[Frame]:
     """Write a small dataset under ``root`` and return its frames (see module doc). Deterministic in seed."""
-    from .raycast import RaycastBackend
+    from ivfc_tools.render.raycast import RaycastBackend
 
     root = Path(root)
     (root / "models").mkdir(parents=True, exist_ok=True)

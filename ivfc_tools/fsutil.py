@@ -1,0 +1,100 @@
+"""File-system helpers used by every stage: atomic writes, file hashes, package versions.
+
+Atomic writes go through a uniquely named temporary file in the destination's folder (so concurrent writers of
+one path never collide and a reader never sees a partial file), created with the permissions of an ordinary
+``open()`` (``0o666`` less the umask, not ``mkstemp``'s ``0o600``), then ``os.replace``\\d onto the target. On any
+failure the temporary file is removed and the target is left as it was.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import pickle
+import tempfile
+from pathlib import Path
+from typing import IO, Iterator
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_path(path, *, fsync: bool = False) -> Iterator[Path]:
+    """Yield a fresh temporary path beside ``path``; on a clean exit it is renamed onto ``path``.
+
+    For writers that want a file name (``torch.save``, PIL, tarfile). The parent folder must exist.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())
+        yield tmp
+        if fsync:
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_open(path, mode: str = "wb", *, fsync: bool = False) -> Iterator[IO]:
+    """``open()`` a temporary file beside ``path`` for writing; renamed onto ``path`` on a clean exit."""
+    with atomic_path(path) as tmp:
+        with open(tmp, mode) as f:
+            yield f
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+
+
+def write_bytes(path, data: bytes, *, fsync: bool = False) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_open(path, "wb", fsync=fsync) as f:
+        f.write(data)
+
+
+def write_text(path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+def write_json(path, obj, *, indent: int | None = 1, sort_keys: bool = True) -> None:
+    """``json.dumps(obj, indent, sort_keys)`` plus a newline, written atomically."""
+    write_text(path, json.dumps(obj, indent=indent, sort_keys=sort_keys) + "\n")
+
+
+def write_pickle(path, obj, *, protocol: int = 4) -> None:
+    """Pickle ``obj`` to ``path`` atomically (only plain data: numpy arrays, builtin containers, numbers)."""
+    write_bytes(path, pickle.dumps(obj, protocol=protocol))
+
+
+def file_sha256(path, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(os.fspath(path), "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def package_versions(names, *, python: bool = False) -> dict[str, str]:
+    """{distribution name: installed version} for those of ``names`` that are installed (+ ``python``)."""
+    import importlib.metadata as md
+    import platform
+
+    out = {"python": platform.python_version()} if python else {}
+    for name in names:
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            pass
+    return out

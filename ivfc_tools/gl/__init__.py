@@ -1,0 +1,1 @@
+"""Headless OpenGL (EGL / OSMesa) and the pyrender scene renderer shared by render's GL backends and synth."""
