@@ -1,4 +1,6 @@
 """Maps are exact: every covered pixel lies on its surface and on its pixel's ray, for both backends."""
+import json
+
 import numpy as np
 import pytest
 import trimesh
@@ -10,7 +12,8 @@ from ivfc_tools.datasets.io import read_color, read_mask
 from ivfc_tools.shards.exr import read_exr
 from helpers.render_fixtures import fixture_consensus, fixture_models, make_scenes
 from ivfc_tools.render.maps import MapParams, render_instance
-from ivfc_tools.shards.tars import encode_sample
+from ivfc_tools.shards.sample import SampleMeta
+from ivfc_tools.shards.writer import encode_sample
 
 PARAMS = MapParams(map_size=96, rgb_size=128)
 
@@ -52,12 +55,12 @@ def _coords(ch, m):
 
 
 def _check_on_surface_and_ray(ch, meta, inst, tol):
-    Km = np.array(meta["crop"]["K_map"])
+    Km = meta.crop.K_map
     s, R, t = inst.s, inst.R, inst.t
     surfaces = {"nocs": fixture_models()[inst.model], "ivfc": fixture_consensus()[inst.category], "ball": None}
     for m, mesh in surfaces.items():
         mask = ch[f"mask.{m}"] > 0.5
-        assert mask.sum() > 50, (m, meta["key"])
+        assert mask.sum() > 50, (m, meta.key)
         p = _coords(ch, m)[mask].astype(np.float64)
         assert np.all(_coords(ch, m)[~mask] == 0)
         if mesh is None:
@@ -86,8 +89,10 @@ def test_every_covered_pixel_is_on_its_surface_and_ray(which, egl_samples, ray_s
 
 def test_half_precision_within_1e3(egl_samples):
     for f, inst, smp in egl_samples[:4]:
-        ch, meta = read_exr(encode_sample(smp, half=True)[cv.MEMBER_MAPS])
-        _check_on_surface_and_ray(ch, meta, inst, 1e-3)
+        members = encode_sample(smp, half=True)
+        ch, meta = read_exr(members[cv.MEMBER_MAPS])
+        assert meta == json.loads(members[cv.MEMBER_JSON])  # the JSON member, also in the EXR header
+        _check_on_surface_and_ray(ch, SampleMeta.from_dict(meta), inst, 1e-3)
 
 
 def test_visible_mask_is_inside_amodal_nocs_mask(egl_samples):
@@ -99,11 +104,11 @@ def test_visible_mask_is_inside_amodal_nocs_mask(egl_samples):
         vis, nocs = smp.channels["mask.visible"] > 0.5, smp.channels["mask.nocs"] > 0.5
         assert vis.sum() > 0
         bad = vis & ~nocs
-        sc = PARAMS.map_size / (smp.meta["crop"]["box_xyxy"][2] - smp.meta["crop"]["box_xyxy"][0])
+        sc = PARAMS.map_size / (smp.meta.crop.box_xyxy[2] - smp.meta.crop.box_xyxy[0])
         if bad.any():
             assert ndimage.distance_transform_edt(~nocs)[bad].max() <= max(sc, 1.0) * np.sqrt(2) + 1e-6, smp.key
         n_vis, n_bad = n_vis + vis.sum(), n_bad + bad.sum()
-        assert 0 < smp.meta["visib_fract"] <= 1.0
+        assert 0 < smp.meta.visib_fract <= 1.0
     assert n_bad <= 0.01 * n_vis, (n_bad, n_vis)
 
 
@@ -121,20 +126,22 @@ def test_crop_camera_and_sample_json(scenes, egl_samples):
     f, inst, smp = egl_samples[0]
     meta = smp.meta
     x1, y1, x2, y2 = inst.bbox_xyxy
-    bx = meta["crop"]["box_xyxy"]
+    bx = meta.crop.box_xyxy
     side = 2.0 * max(x2 - x1, y2 - y1)
     assert np.allclose([bx[2] - bx[0], bx[3] - bx[1]], side)
     assert np.allclose([(bx[0] + bx[2]) / 2, (bx[1] + bx[3]) / 2], [(x1 + x2) / 2, (y1 + y2) / 2])
     sc = PARAMS.map_size / side
-    Km = np.array(meta["crop"]["K_map"])
+    Km = meta.crop.K_map
     assert np.isclose(Km[0, 0], f.K[0, 0] * sc) and np.isclose(Km[0, 2], (f.K[0, 2] - bx[0]) * sc)
     # a source point projects into the crop grid consistently: u' = (u - x0) * sc
     X = np.array([[0.03, -0.02, 0.7]])
     assert np.allclose(cv.project(X, Km), (cv.project(X, f.K) - [bx[0], bx[1]]) * sc)
-    for k in ("key", "dataset", "split", "frame", "index", "instance_id", "class_id", "category", "model", "R", "t",
-              "s", "size", "K", "bbox_xyxy", "crop", "handle_visible", "visib_fract", "has_nocs"):
-        assert k in meta
-    assert meta["key"] == cv.sample_key(f.frame, inst.index) and "." not in meta["key"]
+    text = meta.to_json()
+    assert list(json.loads(text)) == ["K", "R", "bbox_xyxy", "category", "class_id", "crop", "dataset", "frame",
+                                      "handle_visible", "has_nocs", "index", "instance_id", "key", "model", "s",
+                                      "size", "split", "t", "visib_fract"]
+    assert SampleMeta.from_json(text).to_json() == text
+    assert meta.key == cv.sample_key(f.frame, inst.index) and "." not in meta.key
     assert smp.rgb.shape == (PARAMS.rgb_size, PARAMS.rgb_size, 3)
 
 
@@ -145,7 +152,8 @@ def test_no_model_gives_zero_nocs(scenes):
     be.add_mesh("c", fixture_consensus()[inst.category])
     smp = render_instance(be, f, inst, read_color(f.color_path), read_mask(f.mask_path),
                           MapParams(map_size=32, rgb_size=32), None, "c")
-    assert smp.meta["has_nocs"] is False and smp.meta["visib_fract"] is None
+    assert smp.meta.has_nocs is False and smp.meta.visib_fract is None
+    assert '"has_nocs":false' in smp.meta.to_json() and '"visib_fract":null' in smp.meta.to_json()
     assert smp.channels["mask.nocs"].sum() == 0 and np.all(smp.channels["nocs.R"] == 0)
     assert smp.channels["mask.ivfc"].sum() > 0 and smp.channels["mask.visible"].sum() > 0
 

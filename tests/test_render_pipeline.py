@@ -14,7 +14,8 @@ from ivfc_tools import conventions as cv
 from helpers.render_fixtures import make_scenes
 from ivfc_tools.render.maps import MapParams
 from ivfc_tools.render.pipeline import RenderConfig, RenderError, run_render
-from ivfc_tools.shards.tars import read_shard, sha256_file
+from ivfc_tools.fsutil import file_sha256 as sha256_file
+from ivfc_tools.shards.reader import count_samples, iter_shard
 
 PARAMS = MapParams(map_size=48, rgb_size=64)
 
@@ -75,7 +76,7 @@ def test_shards_manifest_and_webdataset(data, tmp_path):
     # a lone EXR is readable by the apt exrheader and self-describing
     if shutil.which("exrheader"):
         p = tmp_path / "one.exr"
-        p.write_bytes(read_shard(urls[0])[0][1][cv.MEMBER_MAPS])
+        p.write_bytes(next(iter_shard(urls[0]))[1][cv.MEMBER_MAPS])
         r = subprocess.run(["exrheader", str(p)], capture_output=True, text=True, timeout=30)
         assert r.returncode == 0 and "ivfc (type string)" in r.stdout
 
@@ -164,7 +165,7 @@ def test_bad_inputs(data, tmp_path, monkeypatch):
     done = sorted(p.name for p in (tmp_path / "full").glob("*.tar"))
     assert done == ["real275-test-000000.tar"]  # the one finished before the failure, complete
     monkeypatch.setattr(tarfile.TarFile, "addfile", real_addfile)
-    assert len(read_shard(tmp_path / "full" / done[0])) == 4
+    assert count_samples(tmp_path / "full" / done[0]) == 4
     assert not list((tmp_path / "full").glob("*.tmp")) and not (tmp_path / "full" / "manifest.json").exists()
 
 
@@ -182,7 +183,7 @@ def test_cli_commands(data, tmp_path):
     r = CliRunner().invoke(inspect, [str(tar)])
     assert r.exit_code == 0 and "samples" in r.output
     exr = tmp_path / "a.exr"
-    exr.write_bytes(read_shard(tar)[0][1][cv.MEMBER_MAPS])
+    exr.write_bytes(next(iter_shard(tar))[1][cv.MEMBER_MAPS])
     r = CliRunner().invoke(inspect, [str(exr), "--json"])
     rep = json.loads(r.output)
     assert rep["channels"]["depth.Z"]["dtype"] == "float32" and rep["missing_channels"] == []

@@ -9,7 +9,7 @@ import trimesh
 from click.testing import CliRunner
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.shards.tars import decode_members, read_shard
+from ivfc_tools.shards.reader import decode_members, iter_shard
 
 synth_cli = pytest.importorskip("ivfc_tools.synth.cli")
 
@@ -46,10 +46,12 @@ def test_cli_render_on_synth_maps_are_exact(synth):
     insts = {cv.sample_key(f.frame, i.index): i for f in frames for i in f.instances}
     n_checked = 0
     for s in man["shards"]:
-        for key, members in read_shard(out / s["name"]):
-            ch, meta, rgb = decode_members(members)
+        for key, members in iter_shard(out / s["name"]):
+            smp = decode_members(members, key)
+            ch = smp.channels
             inst = insts[key]
-            Km = np.array(meta["crop"]["K_map"])
+            assert smp.meta.key == key and smp.meta.frame in {f.frame for f in frames}
+            Km = smp.meta.crop.K_map
             for m, mesh in (("nocs", load_nocs_mesh(inst.model_path, inst.model_kind)),
                             ("ivfc", load_consensus(priors, inst.category))):
                 mask = ch[f"mask.{m}"] > 0.5

@@ -96,7 +96,7 @@ def test_png_rgb_encoder_round_trips_through_pillow():
 
     from PIL import Image
 
-    from ivfc_tools.shards.tars import encode_png_rgb
+    from ivfc_tools.shards.writer import encode_png_rgb
 
     rng = np.random.default_rng(5)
     for shape in ((1, 1, 3), (7, 13, 3), (64, 48, 3)):

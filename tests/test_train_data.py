@@ -26,6 +26,17 @@ def _samples(shards, train, epoch=0, seed=0):
     return {s["key"]: s for s in ds}
 
 
+def _assert_same_tensors(a, b):
+    """Two sample dicts with the same keys, every tensor bit-identical, the sample metadata equal as JSON."""
+    assert sorted(a) == sorted(b)
+    n = 0
+    for name in a:
+        if torch.is_tensor(a[name]):
+            torch.testing.assert_close(a[name], b[name], rtol=0, atol=0)
+            n += 1
+    assert n == 22 and a["meta"].to_json() == b["meta"].to_json()
+
+
 def _unnormalize(rgb):
     return rgb * torch.tensor(D.IMAGENET_STD).view(3, 1, 1) + torch.tensor(D.IMAGENET_MEAN).view(3, 1, 1)
 
@@ -37,8 +48,8 @@ def _map_pixels_project_to_their_source_pixels(s, min_pixels=100):
     m = s["mask_nocs"][0].numpy() > 0
     p = s["nocs"].numpy().transpose(1, 2, 0)[m].astype(np.float64)
     meta = s["meta"]
-    uv = cv.project(cv.to_camera(p, meta["s"], np.array(meta["R"]), np.array(meta["t"])), np.array(meta["K"]))
-    stored_px = (meta["crop"]["box_xyxy"][2] - meta["crop"]["box_xyxy"][0]) / meta["crop"]["map_size"]
+    uv = cv.project(cv.to_camera(p, meta.s, meta.R, meta.t), meta.K)
+    stored_px = (meta.crop.box_xyxy[2] - meta.crop.box_xyxy[0]) / meta.crop.map_size
     err = np.abs(uv - grid[m]).max()
     assert m.sum() > min_pixels
     assert err <= 0.5 * stored_px + 1e-3, (err, stored_px)   # nearest sampling: within half a stored pixel
@@ -49,7 +60,7 @@ def test_eval_crop_geometry_and_targets(shards):
     assert len(samples) == N
     for s in samples.values():
         meta = s["meta"]
-        (cx, cy), w, h = D.bbox_center_size(meta)
+        (cx, cy), w, h = D.bbox_center_size(meta.bbox_xyxy)
         np.testing.assert_allclose(s["crop_center"].numpy(), [cx, cy], atol=1e-4)
         assert float(s["crop_size"]) == pytest.approx(1.5 * max(w, h), rel=1e-6)
         # coord2d at the crop centre (between pixels 31 and 32) = the normalized bbox centre
@@ -62,24 +73,24 @@ def test_eval_crop_geometry_and_targets(shards):
         # t/s projects inside the bbox, near its centre: SITE offsets well inside the crop
         site = site_encode(s["t_over_s"][None], s["crop_center"][None], s["crop_size"][None], s["K"][None])[0]
         assert abs(float(site[0])) < 0.2 and abs(float(site[1])) < 0.2
-        np.testing.assert_allclose(s["t_over_s"].numpy() * float(s["s"]), meta["t"], rtol=1e-6)
+        np.testing.assert_allclose(s["t_over_s"].numpy() * float(s["s"]), meta.t, rtol=1e-6)
         # allocentric -> egocentric round trip
         R_back = allo_to_ego(s["R_allo"][None].double(), s["t"][None].double())[0]
-        np.testing.assert_allclose(R_back.numpy(), meta["R"], atol=1e-5)
+        np.testing.assert_allclose(R_back.numpy(), meta.R, atol=1e-5)
         # the model points lie on the box surface (some coordinate at its half extent)
-        he = half_extents(meta["class_id"])
+        he = half_extents(meta.class_id)
         pts = s["points"].numpy()
         assert pts.shape == (1024, 3)
         assert np.abs(np.abs(pts / he).max(1) - 1).max() < 1e-4
         # visible mask within the amodal mask; IVFC mask overlaps NOCS; sym flags; mean size unit-ish norm
         assert (s["mask_visible"] <= s["mask_nocs"]).all()
         assert (s["mask_ivfc"] * s["mask_nocs"]).sum() > 0.5 * s["mask_nocs"].sum()
-        assert bool(s["sym"]) == (meta["category"] in cv.SYMMETRIC)
+        assert bool(s["sym"]) == (meta.category in cv.SYMMETRIC)
         np.testing.assert_allclose(np.linalg.norm(s["size"].numpy()), 1.0, atol=1e-5)
         # the RGB shows the object where the NOCS mask is (class colour, background grey 90/255)
         rgb = _unnormalize(s["rgb"])
         fg = s["mask_nocs"][0] > 0
-        col = np.asarray(COLORS[meta["class_id"]]) / 255.0
+        col = np.asarray(COLORS[meta.class_id]) / 255.0
         fg_rgb = rgb[:, fg].numpy().T                       # (n, 3): class colour times a face shade 0.6..1
         shade = fg_rgb @ col / (col @ col)
         ok = (shade > 0.55) & (shade < 1.05) & (np.abs(fg_rgb - shade[:, None] * col).max(1) < 0.03)
@@ -92,7 +103,7 @@ def test_dzi_ranges_and_maps_stay_exact(shards):
     samples = list(_samples(shards, train=True, epoch=1).values())
     ratios, shifts = [], []
     for s in samples:
-        (cx, cy), w, h = D.bbox_center_size(s["meta"])
+        (cx, cy), w, h = D.bbox_center_size(s["meta"].bbox_xyxy)
         ratios.append(float(s["crop_size"]) / (1.5 * max(w, h)))
         shifts.append((float(s["crop_center"][0] - cx) / w, float(s["crop_center"][1] - cy) / h))
         _map_pixels_project_to_their_source_pixels(s)
@@ -102,8 +113,7 @@ def test_dzi_ranges_and_maps_stay_exact(shards):
 
 
 def test_dzi_outside_stored_crop_reads_zero():
-    meta = {"bbox_xyxy": [100, 100, 140, 120]}
-    c, side = D.dzi_crop(meta, None)
+    c, side = D.dzi_crop((100, 100, 140, 120), None)
     np.testing.assert_allclose(c, [120, 110])
     assert side == 60.0
     # a crop shifted fully beside the stored crop samples nothing but zeros
@@ -125,8 +135,7 @@ def test_samples_seeded_and_independent_of_worker_count(shards):
     a, b = by_key(0), by_key(2)
     assert sorted(a) == sorted(b) and len(a) == N
     for k in a:
-        for name in D.TENSOR_KEYS:
-            torch.testing.assert_close(a[k][name], b[k][name], rtol=0, atol=0)
+        _assert_same_tensors(a[k], b[k])
     # another epoch draws other augmentations; the same epoch again the same ones
     c = {s["key"]: s for s in ds}
     ds.set_epoch(3)
@@ -181,12 +190,12 @@ def test_real_render_shards_geometry():
         for s in ds:
             _map_pixels_project_to_their_source_pixels(s)
             if not train:
-                (cx, cy), w, h = D.bbox_center_size(s["meta"])
+                (cx, cy), w, h = D.bbox_center_size(s["meta"].bbox_xyxy)
                 W, H = D.IMAGE_SIZES[s["dataset"]]
                 centre = s["coord2d"][:, 31:33, 31:33].mean(dim=(1, 2)).numpy()
                 np.testing.assert_allclose(centre, [2 * cx / W - 1, 2 * cy / H - 1], atol=1e-5)
             R_back = allo_to_ego(s["R_allo"][None].double(), s["t"][None].double())[0]
-            np.testing.assert_allclose(R_back.numpy(), s["meta"]["R"], atol=1e-5)
+            np.testing.assert_allclose(R_back.numpy(), s["meta"].R, atol=1e-5)
 
 
 def test_map_size_and_cache_give_the_same_samples(shards):
@@ -207,14 +216,13 @@ def test_map_size_and_cache_give_the_same_samples(shards):
         assert s["coord2d"].shape == (2, 24, 24) and s["rgb"].shape == (3, 48, 48)
         dx = float(s["coord2d"][0, 0, 1] - s["coord2d"][0, 0, 0]) * 640 / 2
         assert dx == pytest.approx(float(s["crop_size"]) / 24, rel=1e-4)
-        for name in D.TENSOR_KEYS:
-            torch.testing.assert_close(s[name], b[k][name], rtol=0, atol=0)
+        _assert_same_tensors(s, b[k])
     for s in list(a.values())[:4]:
         _map_pixels_project_to_their_source_pixels(s, min_pixels=10)
     # a weaker DZI moves the crop less
     weak = D.ShardDataset(shards, dzi=(0.0, 0.0), **kw)
     weak.set_epoch(1)
     for s in weak:
-        (cx, cy), w, h = D.bbox_center_size(s["meta"])
+        (cx, cy), w, h = D.bbox_center_size(s["meta"].bbox_xyxy)
         np.testing.assert_allclose(s["crop_center"].numpy(), [cx, cy], atol=1e-4)
         assert float(s["crop_size"]) == pytest.approx(1.5 * max(w, h), rel=1e-6)

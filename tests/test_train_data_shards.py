@@ -1,18 +1,15 @@
 """Small, exact ivfc shards for the train tests: analytic ray casting of boxes (NOCS maps), ellipsoids (a stand-in
-consensus shape, IVFC maps) and the NOCS-space ball, in the shard format of ``ivfc render`` (issue 5)."""
+consensus shape, IVFC maps) and the NOCS-space ball, written by the shard writer of ``ivfc render``."""
 from __future__ import annotations
 
-import io
-import json
-import tarfile
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.shards.exr import write_exr
+from ivfc_tools.shards.sample import CropMeta, Sample, SampleMeta
+from ivfc_tools.shards.writer import ShardWriter, encode_sample
 
 K = cv.REAL275_K
 MAP_SIZE, RGB_SIZE, PAD = 128, 256, 2.0
@@ -67,7 +64,7 @@ def _cast(K_crop, n, s, R, t, shape, cid):
 
 
 def make_sample(key, frame, index, cid, s, R, t, dataset="real275", split="test", occlude=False):
-    """One sample's (json dict, exr bytes, png bytes)."""
+    """One :class:`Sample` (SampleMeta, exact maps, RGB of the box in its class colour)."""
     h = half_extents(cid)
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * h
     uv = cv.project(cv.to_camera(corners, s, R, t), K)
@@ -102,16 +99,12 @@ def make_sample(key, frame, index, cid, s, R, t, dataset="real275", split="test"
     shade = np.array([0.6, 1.0, 0.8])[axis]
     rgb = np.full((RGB_SIZE, RGB_SIZE, 3), 90, np.float64)
     rgb[hit] = np.asarray(COLORS[cid])[None] * shade[hit][:, None]
-    buf = io.BytesIO()
-    Image.fromarray(rgb.astype(np.uint8)).save(buf, format="PNG")
-    meta = {"key": key, "dataset": dataset, "split": split, "frame": frame, "index": index, "instance_id": index + 1,
-            "class_id": cid, "category": cv.category_of(cid), "model": f"box{cid}", "R": R.tolist(),
-            "t": t.tolist(), "s": s, "size": (2 * h / np.linalg.norm(2 * h)).tolist(), "K": K.tolist(),
-            "bbox_xyxy": [int(x1), int(y1), int(x2), int(y2)],
-            "crop": {"box_xyxy": box, "map_size": MAP_SIZE, "rgb_size": RGB_SIZE, "K_map": K_map.tolist(),
-                     "K_rgb": K_rgb.tolist()},
-            "handle_visible": True, "visib_fract": float(vis.sum() / max(1, masks["nocs"].sum()))}
-    return meta, write_exr(None, ch, meta), buf.getvalue()
+    meta = SampleMeta(key=key, dataset=dataset, split=split, frame=frame, index=index, instance_id=index + 1,
+                      class_id=cid, category=cv.category_of(cid), model=f"box{cid}", R=R, t=t, s=s,
+                      size=2 * h / np.linalg.norm(2 * h), K=K, bbox_xyxy=(int(x1), int(y1), int(x2), int(y2)),
+                      crop=CropMeta(tuple(box), MAP_SIZE, RGB_SIZE, K_map, K_rgb), handle_visible=True,
+                      visib_fract=float(vis.sum() / max(1, masks["nocs"].sum())), has_nocs=True)
+    return Sample(meta, ch, rgb.astype(np.uint8))
 
 
 def random_pose(rng):
@@ -125,21 +118,17 @@ def write_shards(out, n_samples, per_shard, seed=0, split="test", per_frame=2):
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    paths, tf = [], None
+    paths, w = [], None
     for i in range(n_samples):
         if i % per_shard == 0:
-            if tf is not None:
-                tf.close()
+            if w is not None:
+                w.close()
             paths.append(out / cv.SHARD_PATTERN.format(dataset="real275", split=split, index=len(paths)))
-            tf = tarfile.open(paths[-1], "w")
+            w = ShardWriter(paths[-1])
         frame, index = f"scene_1/{i // per_frame:04d}", i % per_frame
         key = cv.sample_key(frame, index)
         s, R, t = random_pose(rng)
-        meta, exr, png = make_sample(key, frame, index, i % 6 + 1, s, R, t, split=split, occlude=i % 3 == 0)
-        for ext, data in ((cv.MEMBER_JSON, json.dumps(meta).encode()), (cv.MEMBER_MAPS, exr),
-                          (cv.MEMBER_RGB, png)):
-            ti = tarfile.TarInfo(f"{key}.{ext}")
-            ti.size = len(data)
-            tf.addfile(ti, io.BytesIO(data))
-    tf.close()
+        smp = make_sample(key, frame, index, i % 6 + 1, s, R, t, split=split, occlude=i % 3 == 0)
+        w.add(key, encode_sample(smp, half=False))
+    w.close()
     return [str(p) for p in paths]

@@ -1,4 +1,5 @@
 """Training loop, exact resume, evaluation to NOCS results pkls, CLI; small oracle/pose heads to stay fast."""
+import dataclasses
 import json
 import pickle
 
@@ -12,7 +13,7 @@ from ivfc_tools.train import trainer as T
 from ivfc_tools.train.evaluate import evaluate_checkpoint, results_per_frame
 from ivfc_tools.train.metrics import evaluate
 from ivfc_tools.train.results import load_results_dir
-from test_train_data_shards import write_shards
+from test_train_data_shards import make_sample, write_shards
 
 torch.set_num_threads(1)
 SMALL = dict(pose_channels=16, pose_fc=(64, 32))
@@ -102,8 +103,7 @@ def test_results_from_gt_predictions_score_100(data):
     from ivfc_tools.train.data import ShardDataset
     _, test_shards = data
     ds = ShardDataset(test_shards, input_size=32, train=False)
-    preds = [(s["meta"], np.array(s["meta"]["R"]), np.array(s["meta"]["t"]) / s["meta"]["s"],
-              np.array(s["meta"]["size"])) for s in ds]
+    preds = [(s["meta"], s["meta"].R, s["meta"].t / s["meta"].s, s["meta"].size) for s in ds]
     res = results_per_frame(preds)
     assert sorted(res) == ["scene_1_0000", "scene_1_0001", "scene_1_0002"]
     r = res["scene_1_0001"]
@@ -162,13 +162,13 @@ def test_instance_accuracy_counts_every_instance():
         return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
 
     R0, t, s = rx(30.0), np.array([0.1, -0.05, 0.8]), 0.2
-    meta = {"R": R0.tolist(), "t": t.tolist(), "s": s, "category": "camera"}
+    meta = make_sample("scene_1_0000_0", "scene_1/0000", 0, cv.CLASS_IDS["camera"], s, R0, t).meta
     gt = [(meta, R0, t / s, None)] * 3
     acc = instance_accuracy(gt)
     assert acc["n"] == 3 and all(acc[k] == 100.0 for k in ("5deg_0.2d", "10deg_0.2d", "0.2d", "10deg"))
     acc = instance_accuracy([(meta, R0 @ rx(7.0), t / s + np.array([0.3, 0, 0]), None)])
     assert acc["5deg_0.2d"] == 0 and acc["10deg"] == 100 and acc["0.2d"] == 0 and acc["0.5d"] == 100
     assert acc["10deg_0.5d"] == 100 and acc["median_deg"] == pytest.approx(7.0, abs=1e-6)
-    can = dict(meta, category="can")
+    can = dataclasses.replace(meta, class_id=cv.CLASS_IDS["can"], category="can")
     acc = instance_accuracy([(can, R0 @ ry(90.0), t / s, None), (meta, R0 @ ry(90.0), t / s, None)])
     assert acc["10deg"] == 50.0

@@ -108,7 +108,7 @@ def preview(path, out, n):
     """Contact sheet, one row per sample: RGB | NOCS | IVFC | Ball | masks."""
     from ..shards.exr import ExrError
     from .preview import contact_sheet
-    from ..shards.tars import ShardError
+    from ..shards import ShardError
 
     try:
         rows = contact_sheet(path, out, n)

@@ -10,8 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from .. import conventions as cv
+from ..fsutil import file_sha256
+from ..shards import ShardError
 from ..shards.exr import ExrError, read_exr, read_exr_meta
-from ..shards.tars import ShardError, read_shard, sha256_file
+from ..shards.reader import count_samples, iter_shard
+from ..shards.sample import SampleMeta
 
 
 def channel_stats(channels: dict[str, np.ndarray]) -> dict:
@@ -27,8 +30,12 @@ def channel_stats(channels: dict[str, np.ndarray]) -> dict:
 
 
 def inspect_exr_bytes(data: bytes, label: str) -> dict:
+    """A sample EXR's compression, channel stats, missing channels and its header JSON ('meta', checked against
+    :class:`SampleMeta`; ``{}`` when the EXR carries none)."""
     header, _ = read_exr_meta(data, label=label)
     channels, meta = read_exr(data, stored_dtype=True, label=label)
+    if meta:
+        SampleMeta.from_dict(meta, label)  # ShardError naming the EXR if it is not a sample's JSON
     missing = [c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]] + list(cv.MASK_CHANNELS) + [cv.DEPTH_CHANNEL]
     missing = [c for c in missing if c not in channels]
     return {"kind": "exr", "path": label, "bytes": len(data),
@@ -37,18 +44,18 @@ def inspect_exr_bytes(data: bytes, label: str) -> dict:
 
 
 def inspect_shard(path: Path, samples: bool = True) -> dict:
-    entries = read_shard(path)
     per = []
     cats: dict[str, int] = {}
-    for key, members in entries:
+    for key, members in iter_shard(path):
         rec = {"key": key, "members": sorted(members)}
         if samples and cv.MEMBER_MAPS in members:
             e = inspect_exr_bytes(members[cv.MEMBER_MAPS], f"{path}:{key}.{cv.MEMBER_MAPS}")
-            rec.update(category=e["meta"].get("category"), coverage={k: v["coverage"] for k, v in e["channels"].items()
-                                                                       if k.startswith("mask.")})
-            cats[rec["category"]] = cats.get(rec["category"], 0) + 1
+            category = SampleMeta.from_dict(e["meta"], e["path"]).category if e["meta"] else None
+            rec.update(category=category, coverage={k: v["coverage"] for k, v in e["channels"].items()
+                                                    if k.startswith("mask.")})
+            cats[category] = cats.get(category, 0) + 1
         per.append(rec)
-    return {"kind": "shard", "path": str(path), "samples": len(entries), "sha256": sha256_file(path),
+    return {"kind": "shard", "path": str(path), "samples": len(per), "sha256": file_sha256(path),
             "categories": cats, "sample_list": per}
 
 
@@ -57,12 +64,12 @@ def inspect_dir(path: Path) -> dict:
     manifest = json.loads(man.read_text()) if man.is_file() else None
     shards = []
     for tar in sorted(path.glob("*.tar")):
-        entries = read_shard(tar)
-        sha = sha256_file(tar)
+        n = count_samples(tar)
+        sha = file_sha256(tar)
         listed = {s["name"]: s for s in (manifest or {}).get("shards", [])}.get(tar.name)
-        shards.append({"name": tar.name, "samples": len(entries), "sha256": sha,
+        shards.append({"name": tar.name, "samples": n, "sha256": sha,
                        "matches_manifest": None if listed is None else (listed["sha256"] == sha
-                                                                        and listed["samples"] == len(entries))})
+                                                                        and listed["samples"] == n)})
     tmp = sorted(p.name for p in path.glob("*.tmp"))
     return {"kind": "dir", "path": str(path), "manifest": manifest, "shards": shards,
             "samples": sum(s["samples"] for s in shards), "incomplete_temp_files": tmp}
@@ -92,10 +99,10 @@ def format_report(r: dict) -> str:
                          f"[{st['min']:+.5f}, {st['max']:+.5f}]  coverage {st['coverage']:.3f}")
         if r["missing_channels"]:
             lines.append(f"  MISSING channels: {', '.join(r['missing_channels'])}")
-        m = r["meta"]
-        if m:
-            lines.append(f"  sample {m.get('key')}  {m.get('category')}  frame {m.get('frame')}  model {m.get('model')}"
-                         f"  s={m.get('s')}  visib_fract={m.get('visib_fract')}  has_nocs={m.get('has_nocs')}")
+        if r["meta"]:
+            m = SampleMeta.from_dict(r["meta"], r["path"])
+            lines.append(f"  sample {m.key}  {m.category}  frame {m.frame}  model {m.model}"
+                         f"  s={m.s}  visib_fract={m.visib_fract}  has_nocs={m.has_nocs}")
     elif r["kind"] == "shard":
         lines.append(f"  {r['samples']} samples  sha256 {r['sha256'][:16]}…  categories {r['categories']}")
         for s in r["sample_list"][:10]:

@@ -14,6 +14,7 @@ import numpy as np
 from .. import conventions as cv
 from .crop import CropBox, crop_bilinear, crop_box, crop_nearest
 from ..datasets.base import Frame, Instance
+from ..shards.sample import CropMeta, Sample, SampleMeta
 from .rays import PosedRays
 
 
@@ -32,18 +33,6 @@ class MapParams:
                 "ball_radius": self.ball_radius, "half": self.half}
 
 
-@dataclass
-class Sample:
-    """A rendered instance. channels: name -> (map, map) array (conventions channel names; float32 maps and
-    depth, bool masks);
-    rgb (rgb, rgb, 3) uint8; meta: the sample JSON (issue 5 fields + has_nocs)."""
-
-    key: str
-    channels: dict
-    rgb: np.ndarray
-    meta: dict
-
-
 def ball_coords(radius: float, s: float, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int,
                 height: int | None = None, rays: PosedRays | None = None):
     """Amodal (coords (h, w, 3) float32 NOCS, mask bool) of the sphere |p| = radius at pose (s, R, t); h = w if
@@ -56,41 +45,20 @@ def ball_coords(radius: float, s: float, R: np.ndarray, t: np.ndarray, K: np.nda
     return rays.sphere_coords(radius)
 
 
-def _mat(a) -> list:
-    return np.asarray(a, dtype=np.float64).tolist()
-
-
 def sample_meta(frame: Frame, inst: Instance, box: CropBox, params: MapParams, has_nocs: bool,
-                visib_fract: float | None) -> dict:
-    """The sample JSON (key, dataset, split, frame, index, instance_id, class_id, category, model, R, t, s, size,
-    K, bbox_xyxy, crop{box_xyxy, map_size, rgb_size, K_map, K_rgb}, handle_visible, visib_fract, has_nocs)."""
-    return {
-        "key": cv.sample_key(frame.frame, inst.index),
-        "dataset": frame.dataset,
-        "split": frame.split,
-        "frame": frame.frame,
-        "index": int(inst.index),
-        "instance_id": int(inst.instance_id),
-        "class_id": int(inst.class_id),
-        "category": inst.category,
-        "model": inst.model,
-        "R": _mat(inst.R),
-        "t": _mat(np.asarray(inst.t).reshape(3)),
-        "s": float(inst.s),
-        "size": _mat(np.asarray(inst.size).reshape(3)),
-        "K": _mat(frame.K),
-        "bbox_xyxy": [int(v) for v in inst.bbox_xyxy],
-        "crop": {
-            "box_xyxy": [float(v) for v in box.xyxy],
-            "map_size": params.map_size,
-            "rgb_size": params.rgb_size,
-            "K_map": _mat(box.K(frame.K, params.map_size)),
-            "K_rgb": _mat(box.K(frame.K, params.rgb_size)),
-        },
-        "handle_visible": bool(inst.handle_visible),
-        "visib_fract": visib_fract,
-        "has_nocs": bool(has_nocs),
-    }
+                visib_fract: float | None) -> SampleMeta:
+    """The sample's metadata (its JSON member): pose, camera, boxes and crop cameras of ``inst`` in ``frame``."""
+    f64 = np.float64
+    crop = CropMeta(box_xyxy=tuple(float(v) for v in box.xyxy), map_size=params.map_size, rgb_size=params.rgb_size,
+                    K_map=np.asarray(box.K(frame.K, params.map_size), f64),
+                    K_rgb=np.asarray(box.K(frame.K, params.rgb_size), f64))
+    return SampleMeta(
+        key=cv.sample_key(frame.frame, inst.index), dataset=frame.dataset, split=frame.split, frame=frame.frame,
+        index=int(inst.index), instance_id=int(inst.instance_id), class_id=int(inst.class_id),
+        category=inst.category, model=inst.model, R=np.asarray(inst.R, f64), t=np.asarray(inst.t, f64).reshape(3),
+        s=float(inst.s), size=np.asarray(inst.size, f64).reshape(3), K=np.asarray(frame.K, f64),
+        bbox_xyxy=tuple(int(v) for v in inst.bbox_xyxy), crop=crop, handle_visible=bool(inst.handle_visible),
+        visib_fract=visib_fract, has_nocs=bool(has_nocs))
 
 
 def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, ids: np.ndarray,
@@ -126,5 +94,4 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, id
     ch[cv.DEPTH_CHANNEL] = depth
     rgb = crop_bilinear(color, box, params.rgb_size)
     visib = float((vis & m_nocs).sum() / m_nocs.sum()) if model_key is not None and m_nocs.any() else None
-    meta = sample_meta(frame, inst, box, params, model_key is not None, visib)
-    return Sample(meta["key"], ch, rgb, meta)
+    return Sample(sample_meta(frame, inst, box, params, model_key is not None, visib), ch, rgb)

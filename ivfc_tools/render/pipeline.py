@@ -34,7 +34,9 @@ from .. import conventions as cv
 from .backends import BACKENDS, make_backend
 from ..datasets.base import Frame, Instance
 from .maps import MapParams, render_instance
-from ..shards.tars import TMP_SUFFIX, ShardError, ShardWriter, encode_sample, sha256_file
+from ..fsutil import file_sha256 as sha256_file
+from ..shards import ShardError
+from ..shards.writer import TMP_SUFFIX, ShardWriter, encode_sample
 from ..procpool import WorkerError
 
 STATE_DIR = ".ivfc-render"

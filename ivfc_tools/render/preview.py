@@ -11,25 +11,28 @@ import numpy as np
 
 from .. import conventions as cv
 from ..shards.exr import read_exr
-from ..shards.tars import decode_members, read_shard
+from ..shards.reader import decode_members, iter_shard
+from ..shards.sample import SampleMeta
 
 
 def iter_samples(path, n: int):
-    """Up to n (channels, meta, rgb | None) from an EXR, a shard or a render folder (shards in name order)."""
+    """Up to n (channels, SampleMeta | None, rgb | None) from an EXR (meta from its header), a shard or a render
+    folder (shards in name order)."""
     path = Path(path)
     if path.is_file() and path.suffix != ".tar":
         ch, meta = read_exr(path)
-        yield ch, meta, None
+        yield ch, (SampleMeta.from_dict(meta, str(path)) if meta else None), None
         return
     tars = sorted(path.glob("*.tar")) if path.is_dir() else [path]
     if not tars:
         raise ValueError(f"{path}: no shards (*.tar) found")
     k = 0
     for tar in tars:
-        for _, members in read_shard(tar):
+        for key, members in iter_shard(tar):
             if k >= n:
                 return
-            yield decode_members(members)
+            smp = decode_members(members, f"{tar}: sample {key}")
+            yield smp.channels, smp.meta, smp.rgb
             k += 1
 
 
@@ -65,7 +68,8 @@ def contact_sheet(path, out, n: int = 16) -> int:
             ax.set_yticks([])
             if r == 0:
                 ax.set_title(titles[c], fontsize=9)
-        axes[r, 0].set_ylabel(f"{meta.get('category', '?')}\n{meta.get('key', '?')}", fontsize=7)
+        label = f"{meta.category}\n{meta.key}" if meta is not None else "?\n?"
+        axes[r, 0].set_ylabel(label, fontsize=7)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -34,11 +34,8 @@ the JSON ``image_size`` if present, else the dataset's frame size (640 x 480; Wi
 from __future__ import annotations
 
 import glob
-import io
-import json
 import os
 import random
-import tarfile
 import zlib
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -46,12 +43,14 @@ from typing import Iterable, Iterator
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
 from torch.utils.data import IterableDataset, get_worker_info
 
 from ..errors import IvfcError
 from .. import conventions as cv
-from ..shards.exr import read_exr
+from ..shards import ShardError
+from ..shards.reader import count_samples as _count_samples
+from ..shards.reader import decode_members, iter_shard
+from ..shards.sample import SampleMeta
 from .geometry import ego_to_allo
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -64,11 +63,6 @@ COLOR_AUG_P = 0.8
 N_POINTS = 1024
 IMAGE_SIZES = {"real275": cv.NOCS_IMAGE_SIZE, "camera25": cv.NOCS_IMAGE_SIZE, "wild6d": cv.WILD6D_IMAGE_SIZE}
 """(width, height) of source frames per dataset (for the 2D coordinate channels)."""
-MEMBERS = (cv.MEMBER_JSON, cv.MEMBER_MAPS, cv.MEMBER_RGB)
-TENSOR_KEYS = ("rgb", "coord2d", "nocs", "ivfc", "ball", "mask_nocs", "mask_ivfc", "mask_ball", "mask_visible",
-               "class_id", "sym", "R", "R_allo", "t", "s", "t_over_s", "size", "mean_size", "points", "K",
-               "crop_center", "crop_size")
-LIST_KEYS = ("key", "frame", "dataset", "index", "meta")
 
 
 class DataError(IvfcError, ValueError):
@@ -102,19 +96,20 @@ def list_shards(spec: str | os.PathLike | Iterable[str | os.PathLike]) -> list[s
     return out
 
 
-def count_samples(shard: str) -> int:
-    """Number of samples (distinct keys) of a shard tar, from its member names only."""
+def _shard_samples(shard: str, first: int = 0, stride: int = 1, suffixes=None):
+    """:func:`ivfc_tools.shards.reader.iter_shard` with its errors as :class:`DataError`."""
     try:
-        with tarfile.open(shard, "r:") as tf:
-            return len({_split_name(n)[0] for n in tf.getnames()})
-    except (tarfile.TarError, OSError) as e:
-        raise DataError(f"{shard}: not a readable tar shard ({e})") from None
+        yield from iter_shard(shard, first, stride, suffixes)
+    except ShardError as e:
+        raise DataError(str(e)) from None
 
 
-def _split_name(name: str) -> tuple[str, str]:
-    base = os.path.basename(name)
-    key, _, ext = base.partition(".")
-    return key, ext
+def count_samples(shard: str) -> int:
+    """Number of samples of a shard tar, from its member headers only."""
+    try:
+        return _count_samples(shard)
+    except ShardError as e:
+        raise DataError(str(e)) from None
 
 
 # ----------------------------------------------------------------------------------------- splitting
@@ -160,30 +155,10 @@ def batch_order(per_unit_batches: list[int]) -> list[int]:
 
 # ----------------------------------------------------------------------------------------- stages
 def iter_raw(shard: str, first: int = 0, stride: int = 1) -> Iterator[dict]:
-    """Samples of one shard as dicts {'__key__', '__shard__', member ext -> bytes}, every ``stride``-th from
+    """Samples of one shard as dicts {'__key__', '__shard__', member suffix -> bytes}, every ``stride``-th from
     ``first``; members of a sample are consecutive in the tar (webdataset convention)."""
-    try:
-        tf = tarfile.open(shard, "r:")
-    except (tarfile.TarError, OSError) as e:
-        raise DataError(f"{shard}: not a readable tar shard ({e})") from None
-    with tf:
-        cur, idx = None, -1
-        try:
-            for m in tf:
-                if not m.isfile():
-                    continue
-                key, ext = _split_name(m.name)
-                if cur is None or key != cur["__key__"]:
-                    if cur is not None and (idx - first) % stride == 0 and idx >= first:
-                        yield cur
-                    idx += 1
-                    cur = {"__key__": key, "__shard__": shard}
-                if idx >= first and (idx - first) % stride == 0:
-                    cur[ext] = tf.extractfile(m).read()
-        except (tarfile.TarError, OSError, EOFError) as e:
-            raise DataError(f"{shard}: truncated or corrupt tar ({e})") from None
-        if cur is not None and idx >= first and (idx - first) % stride == 0:
-            yield cur
+    for key, members in _shard_samples(shard, first, stride):
+        yield {"__key__": key, "__shard__": shard, **members}
 
 
 def shuffle(samples: Iterable[dict], bufsize: int, rng: random.Random) -> Iterator[dict]:
@@ -205,18 +180,14 @@ MAP_CHANNELS = tuple(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]) + t
 
 
 def decode(raw: dict) -> dict:
-    """Raw members -> {'meta': JSON dict, 'maps': channel -> (h, w) float32, 'rgb': (h, w, 3) uint8,
+    """Raw members -> {'meta': SampleMeta, 'maps': channel -> (h, w) float32, 'rgb': (h, w, 3) uint8,
     'stack': (13, h, w) float32 of MAP_CHANNELS (the 'maps' arrays are views of it), 'rgb_chw': (3, h, w) uint8}."""
     where = f"{raw['__shard__']}: sample {raw['__key__']}"
-    missing = [m for m in MEMBERS if m not in raw]
-    if missing:
-        raise DataError(f"{where}: missing member(s) {', '.join(missing)}")
     try:
-        meta = json.loads(raw[cv.MEMBER_JSON])
-        maps, _ = read_exr(raw[cv.MEMBER_MAPS])
-        rgb = np.asarray(Image.open(io.BytesIO(raw[cv.MEMBER_RGB])).convert("RGB"))
-    except Exception as e:  # json, EXR or PNG decoding
-        raise DataError(f"{where}: cannot decode ({e})") from None
+        smp = decode_members(raw, where)
+    except ShardError as e:
+        raise DataError(str(e)) from None
+    meta, maps, rgb = smp.meta, smp.channels, smp.rgb
     lacking = [c for c in MAP_CHANNELS if c not in maps]
     if lacking:
         raise DataError(f"{where}: EXR lacks channel(s) {', '.join(lacking)}")
@@ -231,17 +202,17 @@ def sample_rng(seed: int, epoch: int, key: str) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(epoch), zlib.crc32(key.encode())])
 
 
-def bbox_center_size(meta: dict) -> tuple[np.ndarray, float, float]:
-    """(centre (2,) px, w, h) of the sample's source bbox (x2/y2 exclusive, continuous pixel coordinates)."""
-    x1, y1, x2, y2 = (float(v) for v in meta["bbox_xyxy"])
+def bbox_center_size(bbox_xyxy) -> tuple[np.ndarray, float, float]:
+    """(centre (2,) px, w, h) of a source bbox (x1, y1, x2, y2) (x2/y2 exclusive, continuous pixel coordinates)."""
+    x1, y1, x2, y2 = (float(v) for v in bbox_xyxy)
     return np.array([(x1 + x2) / 2, (y1 + y2) / 2]), x2 - x1, y2 - y1
 
 
-def dzi_crop(meta: dict, rng: np.random.Generator | None, scale_range: float = DZI_SCALE,
+def dzi_crop(bbox_xyxy, rng: np.random.Generator | None, scale_range: float = DZI_SCALE,
              shift_range: float = DZI_SHIFT) -> tuple[np.ndarray, float]:
-    """Square input crop (centre (2,) px, side px) in source pixels: GIVEPose's DZI with rng (scale 1 +- scale_range,
-    shift +- shift_range x (w, h)), the eval crop if rng is None."""
-    c, w, h = bbox_center_size(meta)
+    """Square input crop (centre (2,) px, side px) in source pixels around the source bbox (x1, y1, x2, y2):
+    GIVEPose's DZI with rng (scale 1 +- scale_range, shift +- shift_range x (w, h)), the eval crop if rng is None."""
+    c, w, h = bbox_center_size(bbox_xyxy)
     side = BBOX_PAD * max(w, h)
     if rng is not None:
         scale = 1.0 + scale_range * rng.uniform(-1.0, 1.0)
@@ -291,23 +262,23 @@ def color_augment(rgb: torch.Tensor, rng: np.random.Generator, p: float = COLOR_
     return x.clamp(0.0, 1.0)
 
 
-def is_symmetric(meta: dict) -> bool:
+def is_symmetric(meta: SampleMeta) -> bool:
     """y-symmetric for the loss and metrics: bottle/bowl/can, and a mug whose handle is not visible."""
-    cat = meta["category"]
-    return cat in cv.SYMMETRIC or (cat == "mug" and not bool(meta.get("handle_visible", True)))
+    cat = meta.category
+    return cat in cv.SYMMETRIC or (cat == "mug" and not meta.handle_visible)
 
 
-def model_points(maps: dict, meta: dict, rng: np.random.Generator, n: int = N_POINTS) -> np.ndarray:
+def model_points(maps: dict, meta: SampleMeta, rng: np.random.Generator, n: int = N_POINTS) -> np.ndarray:
     """(n, 3) float32 NOCS points drawn from the stored amodal NOCS map's covered pixels (the IVFC map's where
     ``has_nocs`` is false or the NOCS map is empty), with replacement only if fewer than n pixels are covered."""
-    order = ("nocs", "ivfc", "ball") if meta.get("has_nocs", True) else ("ivfc", "ball")
+    order = ("nocs", "ivfc", "ball") if meta.has_nocs else ("ivfc", "ball")
     for m in order:
         mask = maps[f"mask.{m}"] > 0.5
         if mask.any():
             pts = np.stack([maps[c][mask] for c in cv.COORD_CHANNELS[m]], -1)
             idx = rng.choice(len(pts), size=n, replace=len(pts) < n)
             return pts[idx].astype(np.float32)
-    raise DataError(f"sample {meta.get('key')}: no covered pixel in any coordinate map")
+    raise DataError(f"sample {meta.key}: no covered pixel in any coordinate map")
 
 
 _MEAN = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
@@ -322,24 +293,24 @@ def make_sample(dec: dict, input_size: int, train: bool, seed: int, epoch: int,
     meta, maps = dec["meta"], dec["maps"]
     key = dec["key"]
     rng = sample_rng(seed, epoch, key)
-    center, side = dzi_crop(meta, rng if train else None, *dzi)
-    K = np.asarray(meta["K"], dtype=np.float64)
-    crop = meta["crop"]
+    center, side = dzi_crop(meta.bbox_xyxy, rng if train else None, *dzi)
+    K = meta.K
+    crop = meta.crop
     # RGB: bilinear, to input_size
-    rgb = _resample(dec["rgb_chw"].float() / 255.0, _crop_grid(center, side, input_size), _affine(crop["K_rgb"], K), "bilinear")
+    rgb = _resample(dec["rgb_chw"].float() / 255.0, _crop_grid(center, side, input_size), _affine(crop.K_rgb, K), "bilinear")
     if train:
         rgb = color_augment(rgb, rng)
     rgb = (rgb - _MEAN) / _STD
     # maps and masks: nearest, to map_size x map_size
     grid_map = _crop_grid(center, side, int(map_size))
-    out_maps = _resample(dec["stack"], grid_map, _affine(crop["K_map"], K), "nearest")
-    W, H = meta.get("image_size") or IMAGE_SIZES.get(meta.get("dataset"), cv.NOCS_IMAGE_SIZE)
+    out_maps = _resample(dec["stack"], grid_map, _affine(crop.K_map, K), "nearest")
+    W, H = meta.image_size or IMAGE_SIZES.get(meta.dataset, cv.NOCS_IMAGE_SIZE)
     coord2d = np.stack([2 * grid_map[..., 0] / W - 1, 2 * grid_map[..., 1] / H - 1]).astype(np.float32)
     # targets
-    R = torch.tensor(meta["R"], dtype=torch.float32)
-    t = torch.tensor(meta["t"], dtype=torch.float32)
-    s = float(meta["s"])
-    cid = int(meta["class_id"])
+    R = torch.tensor(meta.R, dtype=torch.float32)
+    t = torch.tensor(meta.t, dtype=torch.float32)
+    s = meta.s
+    cid = meta.class_id
     sample = {
         "rgb": rgb,
         "coord2d": torch.from_numpy(coord2d),
@@ -350,13 +321,13 @@ def make_sample(dec: dict, input_size: int, train: bool, seed: int, epoch: int,
         "t": t,
         "s": torch.tensor(s, dtype=torch.float32),
         "t_over_s": t / s,
-        "size": torch.tensor(meta["size"], dtype=torch.float32),
+        "size": torch.tensor(meta.size, dtype=torch.float32),
         "mean_size": torch.as_tensor(np.asarray(mean_sizes[cid]), dtype=torch.float32),
         "points": torch.from_numpy(model_points(maps, meta, rng)),
         "K": torch.from_numpy(K.astype(np.float32)),
         "crop_center": torch.from_numpy(center.astype(np.float32)),
         "crop_size": torch.tensor(side, dtype=torch.float32),
-        "key": key, "frame": meta["frame"], "dataset": meta["dataset"], "index": int(meta["index"]),
+        "key": key, "frame": meta.frame, "dataset": meta.dataset, "index": meta.index,
         "meta": meta,
     }
     for i, m in enumerate(cv.COORD_MAPS):
@@ -367,11 +338,10 @@ def make_sample(dec: dict, input_size: int, train: bool, seed: int, epoch: int,
 
 
 def collate(samples: list[dict]) -> dict:
-    """List of sample dicts -> batch: tensors stacked on a new dim 0 (TENSOR_KEYS), lists for LIST_KEYS."""
-    batch = {k: torch.stack([s[k] for s in samples]) for k in TENSOR_KEYS}
-    for k in LIST_KEYS:
-        batch[k] = [s[k] for s in samples]
-    return batch
+    """List of sample dicts -> batch: tensor values stacked on a new dim 0, the others (key, frame, dataset, index,
+    meta: SampleMeta) as lists."""
+    return {k: torch.stack([s[k] for s in samples]) if torch.is_tensor(v) else [s[k] for s in samples]
+            for k, v in samples[0].items()}
 
 
 # ----------------------------------------------------------------------------------------- mean sizes
@@ -384,16 +354,16 @@ def category_mean_sizes(shards: list[str]) -> dict[int, list[float]]:
     sums = {cid: np.zeros(3) for cid in cv.CATEGORY_OF_ID}
     counts = dict.fromkeys(cv.CATEGORY_OF_ID, 0)
     for shard in shards:
-        try:
-            with tarfile.open(shard, "r:") as tf:
-                for m in tf:
-                    if m.isfile() and _split_name(m.name)[1] == cv.MEMBER_JSON:
-                        meta = json.loads(tf.extractfile(m).read())
-                        cid = int(meta["class_id"])
-                        sums[cid] += np.asarray(meta["size"], dtype=np.float64)
-                        counts[cid] += 1
-        except (tarfile.TarError, OSError, ValueError, KeyError) as e:
-            raise DataError(f"{shard}: cannot read sample sizes ({e})") from None
+        for key, members in _shard_samples(shard, suffixes=(cv.MEMBER_JSON,)):
+            where = f"{shard}: sample {key}"
+            if cv.MEMBER_JSON not in members:
+                raise DataError(f"{where}: missing member(s) {cv.MEMBER_JSON}")
+            try:
+                meta = SampleMeta.from_json(members[cv.MEMBER_JSON], where)
+            except ShardError as e:
+                raise DataError(str(e)) from None
+            sums[meta.class_id] += meta.size
+            counts[meta.class_id] += 1
     return {cid: (sums[cid] / counts[cid] if counts[cid] else UNIT_CUBE_SIZE).tolist() for cid in sums}
 
 

@@ -49,7 +49,7 @@ def _orthonormal(R: np.ndarray) -> np.ndarray:
 
 @torch.no_grad()
 def predict(model, ds: ShardDataset, device, batch_size: int = 32, workers: int = 0, progress: bool = True):
-    """Per instance (meta dict, R (3, 3) egocentric, t_over_s (3,), size (3,) unit norm), in shard order."""
+    """Per instance (SampleMeta, R (3, 3) egocentric, t_over_s (3,), size (3,) unit norm), in shard order."""
     model.eval()
     loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
     out = []
@@ -73,10 +73,10 @@ def instance_accuracy(preds) -> dict:
     if not preds:
         return {"n": 0}
     R = torch.from_numpy(np.stack([p[1] for p in preds]))
-    R_gt = torch.tensor(np.stack([np.asarray(p[0]["R"], np.float64) for p in preds]))
+    R_gt = torch.tensor(np.stack([p[0].R for p in preds]))
     sym = torch.tensor([is_symmetric(p[0]) for p in preds])
     deg = rotation_error_deg(R, R_gt, sym).numpy()
-    shift = np.array([np.linalg.norm(p[2] - np.asarray(p[0]["t"], np.float64) / float(p[0]["s"])) for p in preds])
+    shift = np.array([np.linalg.norm(p[2] - p[0].t / p[0].s) for p in preds])
     out = {"n": len(preds), "median_deg": float(np.median(deg)), "median_shift_d": float(np.median(shift))}
     for k, (d, t) in INSTANCE_THRESHOLDS.items():
         ok = np.ones(len(preds), bool)
@@ -93,24 +93,24 @@ def results_per_frame(preds) -> dict[str, dict]:
     groups: dict[tuple, list] = {}
     for p in preds:
         m = p[0]
-        groups.setdefault((m["dataset"], m.get("split", ""), m["frame"]), []).append(p)
+        groups.setdefault((m.dataset, m.split, m.frame), []).append(p)
     prefix = len({k[:2] for k in groups}) > 1
     out = {}
     for (dataset, split, frame), items in sorted(groups.items()):
-        items.sort(key=lambda p: int(p[0]["index"]))
+        items.sort(key=lambda p: p[0].index)
         metas = [p[0] for p in items]
-        gt_RT = np.stack([cv.sRT_matrix(m["s"], np.array(m["R"]), np.array(m["t"])) for m in metas])
-        pred_RT = np.stack([cv.sRT_matrix(m["s"], R, ts * m["s"]) for m, R, ts, _ in items])
-        boxes = np.array([cv.bbox_xyxy_to_yxyx(m["bbox_xyxy"]) for m in metas], dtype=np.int64)
-        cls = np.array([int(m["class_id"]) for m in metas], dtype=np.int64)
+        gt_RT = np.stack([cv.sRT_matrix(m.s, m.R, m.t) for m in metas])
+        pred_RT = np.stack([cv.sRT_matrix(m.s, R, ts * m.s) for m, R, ts, _ in items])
+        boxes = np.array([cv.bbox_xyxy_to_yxyx(m.bbox_xyxy) for m in metas], dtype=np.int64)
+        cls = np.array([m.class_id for m in metas], dtype=np.int64)
         key = frame.replace("/", "_")
         if prefix:
             key = f"{dataset}_{split}_{key}"
         out[key] = {
             "image_path": f"{dataset}/{split}/{frame}",
             "gt_class_ids": cls, "gt_bboxes": boxes, "gt_RTs": gt_RT,
-            "gt_scales": np.array([m["size"] for m in metas], dtype=np.float64),
-            "gt_handle_visibility": np.array([int(bool(m.get("handle_visible", True))) for m in metas]),
+            "gt_scales": np.array([m.size for m in metas], dtype=np.float64),
+            "gt_handle_visibility": np.array([int(m.handle_visible) for m in metas]),
             "pred_class_ids": cls.copy(), "pred_bboxes": boxes.copy(), "pred_scores": np.ones(len(metas)),
             "pred_RTs": pred_RT, "pred_scales": np.stack([p[3] for p in items]),
         }

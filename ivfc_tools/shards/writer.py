@@ -1,15 +1,14 @@
-"""Deterministic webdataset tar shards of samples: encoding, writing (temp name + rename), reading, hashing.
+"""Writing deterministic webdataset tar shards: sample encoding (JSON, EXR, PNG) and the shard writer.
 
 A shard is a plain tar (GNU format) whose members are ``<key>.json``, ``<key>.maps.exr``, ``<key>.rgb.png``
 per sample, all members sorted by name, every header fixed (mtime 0, uid/gid 0, no user/group names, mode 0644),
 so the same samples always give the same bytes (and sha256). It is written to ``<name>.tmp`` and renamed to
-``<name>`` only when complete: a file named ``*.tar`` is always a complete shard.
+``<name>`` only when complete: a file named ``*.tar`` is always a complete shard. Reading: :mod:`.reader`.
 """
 from __future__ import annotations
 
 import hashlib
 import io
-import json
 import os
 import struct
 import tarfile
@@ -17,20 +16,16 @@ import zlib
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
-from ..errors import IvfcError
 from .. import conventions as cv
+from . import ShardError
 from .deflate import compress
-from .exr import read_exr, write_exr
+from .exr import write_exr
+from .sample import Sample
 
 PNG_COMPRESS_LEVEL = 1
 """zlib level of the RGB crop PNGs (see :func:`encode_png_rgb`)."""
 TMP_SUFFIX = ".tmp"
-
-
-class ShardError(IvfcError, OSError):
-    """A shard that cannot be written or read; ``str(e)`` is one line naming the file."""
 
 
 def _png_chunk(tag: bytes, data: bytes) -> bytes:
@@ -56,21 +51,12 @@ def encode_png_rgb(img: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
             + _png_chunk(b"IDAT", compress(rows, level)) + _png_chunk(b"IEND", b""))
 
 
-def encode_sample(sample, half: bool) -> dict[str, bytes]:
-    """maps.Sample -> member suffix -> bytes (``json``, ``maps.exr``, ``rgb.png``)."""
-    meta_json = json.dumps(sample.meta, sort_keys=True, indent=None, separators=(",", ":"))
+def encode_sample(sample: Sample, half: bool) -> dict[str, bytes]:
+    """A :class:`~.sample.Sample` -> member suffix -> bytes (``json``, ``maps.exr``, ``rgb.png``); ``half``: coordinate
+    channels as half floats (see :mod:`.exr`)."""
+    meta_json = sample.meta.to_json()
     exr = write_exr(None, sample.channels, meta_json, half=half)  # the same JSON in the EXR header
     return {cv.MEMBER_JSON: meta_json.encode(), cv.MEMBER_MAPS: exr, cv.MEMBER_RGB: encode_png_rgb(sample.rgb)}
-
-
-def sha256_file(path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                return h.hexdigest()
-            h.update(b)
 
 
 def _tarinfo(name: str, size: int) -> tarfile.TarInfo:
@@ -149,14 +135,6 @@ class ShardWriter:
             pass
 
 
-def write_shard(path, samples: list[tuple[str, dict[str, bytes]]]) -> str:
-    """Write (key, members) samples, sorted by key, as one deterministic tar at ``path``; returns sha256."""
-    w = ShardWriter(path)
-    for key, members in sorted(samples, key=lambda km: km[0]):
-        w.add(key, members)
-    return w.close()
-
-
 class _HashingWriter:
     """File-like wrapper hashing everything written (tarfile only needs write/tell)."""
 
@@ -170,29 +148,3 @@ class _HashingWriter:
 
     def tell(self) -> int:
         return self.pos
-
-
-def read_shard(path) -> list[tuple[str, dict[str, bytes]]]:
-    """A shard -> [(key, {suffix: bytes})] in member order; :class:`ShardError` if unreadable."""
-    out: dict[str, dict[str, bytes]] = {}
-    try:
-        with tarfile.open(path, mode="r:") as tar:
-            for m in tar:
-                if not m.isfile():
-                    continue
-                key, _, suffix = m.name.partition(".")
-                out.setdefault(key, {})[suffix] = tar.extractfile(m).read()
-    except (OSError, tarfile.TarError, EOFError) as e:
-        raise ShardError(f"{path}: unreadable shard ({e})") from None
-    return list(out.items())
-
-
-def decode_members(members: dict[str, bytes]) -> tuple[dict[str, np.ndarray], dict, np.ndarray | None]:
-    """Sample members -> (channels name -> (h, w) float32, meta, rgb (h, w, 3) uint8 or None)."""
-    channels, meta = read_exr(members[cv.MEMBER_MAPS])
-    if cv.MEMBER_JSON in members:
-        meta = json.loads(members[cv.MEMBER_JSON])
-    rgb = None
-    if cv.MEMBER_RGB in members:
-        rgb = np.asarray(Image.open(io.BytesIO(members[cv.MEMBER_RGB])).convert("RGB"))
-    return channels, meta, rgb

@@ -1,0 +1,91 @@
+"""Reading webdataset tar shards: the one tar iterator of every reader (train, inspect, preview, tests).
+
+A sample is the run of consecutive tar members sharing a key; member name = ``<key>.<suffix>`` with the key
+everything before the first dot of the file name (webdataset's ``base_plus_ext``). Non-file members are ignored.
+Every problem raises :class:`ShardError` with one line naming the shard (and the sample).
+"""
+from __future__ import annotations
+
+import io
+import tarfile
+from typing import Collection, Iterator
+
+import numpy as np
+from PIL import Image
+
+from .. import conventions as cv
+from . import ShardError
+from .exr import read_exr
+from .sample import Sample, SampleMeta
+
+MEMBERS = (cv.MEMBER_JSON, cv.MEMBER_MAPS, cv.MEMBER_RGB)
+"""Member suffixes of every sample."""
+
+
+def split_name(name: str) -> tuple[str, str]:
+    """Tar member name -> (sample key, suffix): ``'a/b.maps.exr'`` -> ``('a/b', 'maps.exr')``."""
+    folder, _, base = name.rpartition("/")
+    key, _, suffix = base.partition(".")
+    return (f"{folder}/{key}" if folder else key), suffix
+
+
+def iter_shard(path, first: int = 0, stride: int = 1,
+               suffixes: Collection[str] | None = None) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """(key, {suffix: bytes}) of every ``stride``-th sample from the ``first`` (0-based), in tar order.
+
+    suffixes : read only these members (None: all; ``()``: none, for counting). Members of skipped samples are
+    never read. :class:`ShardError` if the tar is unreadable or truncated, a member has no suffix, a sample's
+    members are not consecutive or a member repeats.
+    """
+    try:
+        tf = tarfile.open(path, "r:")
+    except (tarfile.TarError, OSError) as e:
+        raise ShardError(f"{path}: not a readable tar shard ({e})") from None
+    with tf:
+        seen: set[str] = set()
+        cur, members, idx, keep = None, {}, -1, False
+        try:
+            for m in tf:
+                if not m.isfile():
+                    continue
+                key, suffix = split_name(m.name)
+                if not key or not suffix:
+                    raise ShardError(f"{path}: member {m.name!r} is not named <key>.<suffix>")
+                if key != cur:
+                    if keep:
+                        yield cur, members
+                    if key in seen:
+                        raise ShardError(f"{path}: members of sample {key} are not consecutive")
+                    seen.add(key)
+                    cur, members, idx = key, {}, idx + 1
+                    keep = idx >= first and (idx - first) % stride == 0
+                if keep and (suffixes is None or suffix in suffixes):
+                    if suffix in members:
+                        raise ShardError(f"{path}: sample {key} has two {suffix} members")
+                    members[suffix] = tf.extractfile(m).read()
+        except ShardError:
+            raise
+        except (tarfile.TarError, OSError, EOFError) as e:
+            raise ShardError(f"{path}: truncated or corrupt tar shard ({e})") from None
+        if keep:
+            yield cur, members
+
+
+def count_samples(path) -> int:
+    """Number of samples of a shard, from its member headers only."""
+    return sum(1 for _ in iter_shard(path, suffixes=()))
+
+
+def decode_members(members: dict[str, bytes], where: str) -> Sample:
+    """A sample's members -> :class:`Sample` (channels name -> (h, w) float32, meta from the ``json`` member,
+    rgb (h, w, 3) uint8). ``where`` (e.g. ``'<shard>: sample <key>'``) starts every error message."""
+    missing = [m for m in MEMBERS if m not in members]
+    if missing:
+        raise ShardError(f"{where}: missing member(s) {', '.join(missing)}")
+    meta = SampleMeta.from_json(members[cv.MEMBER_JSON], where)
+    try:
+        channels, _ = read_exr(members[cv.MEMBER_MAPS])
+        rgb = np.asarray(Image.open(io.BytesIO(members[cv.MEMBER_RGB])).convert("RGB"))
+    except Exception as e:  # EXR or PNG decoding
+        raise ShardError(f"{where}: cannot decode ({e})") from None
+    return Sample(meta, channels, rgb)
