@@ -93,7 +93,10 @@ def main() -> None:
 
     from ivfc_tools.datasets import open_dataset
     from ivfc_tools.render.maps import MapParams
-    from ivfc_tools.render.pipeline import RenderConfig, prestart, run_render
+    from ivfc_tools.render.config import RenderConfig
+    from ivfc_tools.render.run import run_render
+    from ivfc_tools.render.timing import StageClock
+    from ivfc_tools.render.worker import prestart
 
     tmp = Path(tempfile.mkdtemp(prefix="ivfc_render_bench_"))
     data = Path(args.data) if args.data else tmp / "synth"
@@ -114,14 +117,15 @@ def main() -> None:
         prestart(args.backend, w)  # as ivfc render: the render workers' imports overlap the reading
         frames = list(open_dataset(args.dataset, root, args.split).frames(workers=w))
         c0, t0 = time.process_time(), time.perf_counter()
-        res = run_render(frames, cfg)
+        clock = StageClock()  # the run books its stages on it (workers send their totals back)
+        res = run_render(frames, cfg, clock=clock)
         wall = time.perf_counter() - t0
         k = max(res.samples, 1)
         main_cpu = 1e3 * (time.process_time() - c0) / k
-        tc = {s: 1e3 * v / k for s, v in res.cpu.items()}
+        tc = {s: 1e3 * v / k for s, v in clock.cpu.items()}
         # one worker renders in the main process; more are separate processes (forked by a fork server)
         total = main_cpu if w == 1 else main_cpu + sum(tc[s] for s in ("read", "mesh", "render", "encode"))
-        print(f"{w:>7} {t0 - t_read:>9.2f} {res.samples / wall:>13.1f} {res.startup:>7.2f} {res.steady:>7.1f} "
+        print(f"{w:>7} {t0 - t_read:>9.2f} {res.samples / wall:>13.1f} {clock.startup:>7.2f} {clock.steady:>7.1f} "
               f"{res.samples / (time.perf_counter() - t_read):>10.1f} | {'':12s}{tc['read']:>5.2f} {tc['mesh']:>5.2f} "
               f"{tc['render']:>6.2f} {tc['encode']:>6.2f} {main_cpu:>5.2f} {total:>6.2f}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")

@@ -13,8 +13,10 @@ from click.testing import CliRunner
 from ivfc_tools import conventions as cv
 from helpers.render_fixtures import make_scenes
 from ivfc_tools.render.maps import MapParams
-from ivfc_tools.render.pipeline import RenderConfig, RenderError, run_render
-from ivfc_tools.shards.tars import read_shard, sha256_file
+from ivfc_tools.fsutil import file_sha256 as sha256_file
+from ivfc_tools.render.config import RenderConfig, RenderError
+from ivfc_tools.render.run import run_render
+from ivfc_tools.shards.tars import read_shard
 
 PARAMS = MapParams(map_size=48, rgb_size=64)
 
@@ -50,6 +52,13 @@ def test_shards_manifest_and_webdataset(data, tmp_path):
         assert sha256_file(out / s["name"]) == s["sha256"]
     for k in ("dataset", "split", "root", "priors_hash", "backend", "parameters", "versions"):
         assert k in man
+    # the fixture priors have no manifest.json: identified by their consensus meshes
+    import hashlib
+
+    h = hashlib.sha256()
+    for c in sorted({i.category for f in frames for i in f.instances}):
+        h.update(c.encode() + (root / "PRIORS" / c / "consensus.obj").read_bytes())
+    assert man["priors_hash"] == "consensus-sha256:" + h.hexdigest()
     # the webdataset package reads the shards unmodified (EXR via our decoder)
     import webdataset as wds
 
@@ -114,10 +123,16 @@ def test_partition_union_equals_single_run_and_resume(data, tmp_path):
 def test_workers_give_identical_shards(data, tmp_path, backend, workers):
     """egl workers are spawned, raycast workers forked (with the parent's consensus meshes): same bytes."""
     root, frames = data
+    from ivfc_tools.render.timing import StageClock
+
     a = run_render(frames, _cfg(root, tmp_path / "w1", backend=backend, workers=1, shard_size=6))
-    b = run_render(frames, _cfg(root, tmp_path / "wn", backend=backend, workers=workers, shard_size=6))
+    clock = StageClock()  # a timed run (the workers send their stage totals back) writes the same bytes
+    b = run_render(frames, _cfg(root, tmp_path / "wn", backend=backend, workers=workers, shard_size=6), clock=clock)
     assert a.samples == b.samples > 0
     assert _tree(tmp_path / "w1") == _tree(tmp_path / "wn")
+    assert all(clock.wall[s] > 0 and clock.cpu[s] > 0 for s in ("read", "mesh", "render", "encode"))
+    assert clock.wall["write"] > 0 and clock.n_items == sum(len(f.instances) for f in frames)
+    assert 0 < clock.startup < b.seconds + clock.startup and clock.steady > 0
 
 
 def test_bad_inputs(data, tmp_path, monkeypatch):
@@ -129,6 +144,16 @@ def test_bad_inputs(data, tmp_path, monkeypatch):
     cfg = _cfg(root, tmp_path / "np")
     cfg.priors = pri
     with pytest.raises(RenderError, match=r"mug.*consensus"):
+        run_render(frames, cfg)
+    assert not list((tmp_path / "np").glob("*.tar"))
+    # a consensus mesh with a non-finite vertex: stopped the same way, naming the file
+    shutil.copytree(root / "PRIORS" / "bowl", pri / "mug")
+    obj = pri / "mug" / "consensus.obj"
+    lines = obj.read_text().splitlines(keepends=True)
+    k = next(n for n, ln in enumerate(lines) if ln.startswith("v "))
+    lines[k] = "v nan " + " ".join(lines[k].split()[2:]) + "\n"
+    obj.write_text("".join(lines))
+    with pytest.raises(RenderError, match=r"mug/consensus\.obj: consensus mesh has no faces or non-finite"):
         run_render(frames, cfg)
     assert not list((tmp_path / "np").glob("*.tar"))
     # a missing model file and a corrupt frame: those instances are skipped with reasons, the rest rendered
@@ -204,7 +229,7 @@ def test_export_givepose_pngs(data, tmp_path):
 
     from ivfc_tools.render.export import export_givepose, export_png_path
     from helpers.render_fixtures import fixture_consensus
-    from ivfc_tools.render.pipeline import Worker
+    from ivfc_tools.render.worker import Worker
     from ivfc_tools.render.raycast import RaycastBackend
 
     root, frames = data
@@ -245,7 +270,7 @@ def test_mug_meta_instances_render_the_same_physical_object(data):
     import copy
 
     from ivfc_tools.datasets.labels import apply_mug_meta
-    from ivfc_tools.render.pipeline import Worker
+    from ivfc_tools.render.worker import Worker
 
     root, frames = data
     f = frames[0]
@@ -255,8 +280,8 @@ def test_mug_meta_instances_render_the_same_physical_object(data):
         moved = copy.deepcopy(inst)
         moved.s, moved.R, moved.t = apply_mug_meta(inst.s, inst.R, inst.t, shift, scale)
         moved.mug_shift, moved.mug_scale = shift, scale
-        (a,), _ = w.process(f, [(0, inst)])
-        (b,), _ = w.process(f, [(0, moved)])
+        (a,) = w.process(f, [(0, inst)])
+        (b,) = w.process(f, [(0, moved)])
         da = read_exr_pair(a[2])
         db = read_exr_pair(b[2])
         cov = da["mask.nocs"] > 0.5

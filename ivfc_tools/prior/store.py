@@ -47,21 +47,33 @@ def _read_plain_obj(p: Path) -> tuple[np.ndarray, np.ndarray] | None:
     return v, f
 
 
-def load_consensus(priors_dir, category: str) -> trimesh.Trimesh:
-    """The category's consensus mesh (NOCS frame, float64 vertices) from ``consensus.obj`` (else ``.ply``)."""
+CONSENSUS_FILES = ("consensus.obj", "consensus.ply")
+"""A category's consensus mesh file names under ``PRIORS/<category>/``, in the order they are looked for."""
+
+
+def consensus_file(priors_dir, category: str) -> Path | None:
+    """``PRIORS/<category>/consensus.obj`` (else ``.ply``) if present, else None."""
     d = Path(priors_dir) / category
-    for name in ("consensus.obj", "consensus.ply"):
-        p = d / name
-        if p.is_file():
-            plain = _read_plain_obj(p) if name.endswith(".obj") else None
-            if plain is not None:
-                return trimesh.Trimesh(*plain, process=False)
-            try:
-                m = trimesh.load(p, force="mesh", process=False)
-            except Exception as e:
-                raise PriorStoreError(f"{p}: unreadable consensus mesh ({type(e).__name__})") from None
-            return trimesh.Trimesh(np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces), process=False)
-    raise PriorStoreError(f"{d / 'consensus.obj'}: missing consensus mesh for {category!r} (run ivfc build-prior)")
+    return next((d / n for n in CONSENSUS_FILES if (d / n).is_file()), None)
+
+
+def load_consensus(priors_dir, category: str) -> trimesh.Trimesh:
+    """The category's consensus mesh (NOCS frame, float64 vertices) from ``consensus.obj`` (else ``.ply``);
+    PriorStoreError naming the file if it is missing, unreadable, has no faces or non-finite vertices."""
+    p = consensus_file(priors_dir, category)
+    if p is None:
+        raise PriorStoreError(f"{Path(priors_dir) / category / CONSENSUS_FILES[0]}: missing consensus mesh for "
+                              f"{category!r} (run ivfc build-prior)")
+    plain = _read_plain_obj(p) if p.suffix == ".obj" else None
+    if plain is None:
+        try:
+            m = trimesh.load(p, force="mesh", process=False)
+        except Exception as e:
+            raise PriorStoreError(f"{p}: unreadable consensus mesh ({type(e).__name__})") from None
+        plain = np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces)
+    if len(plain[1]) == 0 or not np.isfinite(plain[0]).all():
+        raise PriorStoreError(f"{p}: consensus mesh has no faces or non-finite vertices")
+    return trimesh.Trimesh(*plain, process=False)
 
 
 def load_prior_points(priors_dir, category: str) -> np.ndarray:
@@ -89,3 +101,21 @@ def manifest_hash(priors_dir) -> str:
     if not p.is_file():
         raise PriorStoreError(f"{p}: missing priors manifest (run ivfc build-prior)")
     return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def priors_hash(priors_dir, categories) -> str:
+    """What identifies the priors a render used: :func:`manifest_hash`; for a priors folder without a manifest
+    (hand-made), ``'consensus-sha256:'`` + sha256 over (category name, consensus file bytes) of ``categories``
+    in sorted order."""
+    try:
+        return manifest_hash(priors_dir)
+    except PriorStoreError:
+        pass
+    h = hashlib.sha256()
+    for c in sorted(categories):
+        p = consensus_file(priors_dir, c)
+        if p is None:
+            raise PriorStoreError(f"{Path(priors_dir) / c / CONSENSUS_FILES[0]}: missing consensus mesh for {c!r}")
+        h.update(c.encode())
+        h.update(p.read_bytes())
+    return "consensus-sha256:" + h.hexdigest()

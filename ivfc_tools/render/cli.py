@@ -62,7 +62,9 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
            ball_radius, half, shard_size, num_shards, shard_index, resume):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
     from .maps import MapParams
-    from .pipeline import RenderConfig, RenderError, prestart, run_render
+    from .config import RenderConfig, RenderError
+    from .run import run_render
+    from .worker import prestart
 
     if shard_index >= num_shards:
         raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
@@ -129,7 +131,8 @@ def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, ba
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
     from .export import MAP_DIRS, export_givepose
     from .maps import MapParams
-    from .pipeline import RenderError, Worker, load_consensus
+    from ..prior.store import load_consensus
+    from .worker import Worker
 
     wanted = [m.strip() for m in maps.split(",") if m.strip()]
     bad = [m for m in wanted if m not in MAP_DIRS]
@@ -143,7 +146,7 @@ def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, ba
         w = Worker(backend, MapParams(map_size=16), Path(priors))
         written, skipped = export_givepose(frames, root, w, out, wanted, ball_radius)
         w.close()
-    except (RenderError, OSError) as e:
+    except OSError as e:  # prior.store's PriorStoreError is one
         raise click.ClickException(str(e)) from None
     for key, reason in skipped:
         click.echo(f"skipped {key}: {reason}", err=True)

@@ -49,7 +49,7 @@ def _save_png(path: Path, img: np.ndarray) -> None:
 
 
 def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: float = 0.5, progress: bool = True):
-    """Write the PNGs for every instance of ``frames``; ``worker`` is a pipeline.Worker (backend + mesh cache)
+    """Write the PNGs for every instance of ``frames``; ``worker`` is a render.worker.Worker (backend + mesh cache)
     whose backend will be resized per frame. Returns (written paths, skipped [(key, reason)])."""
     from tqdm import tqdm
 
