@@ -15,6 +15,7 @@ import numpy as np
 from PIL import Image, ImageFile
 
 from ..errors import IvfcError
+from ..safeload import UnsafePickleError, load_pickle
 from .. import conventions as cv
 
 ImageFile.LOAD_TRUNCATED_IMAGES = False  # a truncated PNG must fail loudly, never decode half an image
@@ -158,13 +159,19 @@ def read_coord(path) -> np.ndarray:
 
 
 def read_pkl(path):
-    """Unpickle a file (latin1 for Python-2 pickles of the NOCS/SPD releases)."""
+    """Unpickle a file of plain data (latin1 for Python-2 pickles of the NOCS/SPD releases).
+
+    Only builtin and numpy data is admitted (:mod:`ivfc_tools.safeload`): a pickle naming any other global
+    raises :class:`~ivfc_tools.safeload.UnsafePickleError`, which is not a DatasetError (no reader skips it)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing file")
     try:
-        with open(path, "rb") as f:
-            return pickle.load(f, encoding="latin1")
+        return load_pickle(path, encoding="latin1")
+    except UnsafePickleError:
+        raise
+    except OSError as e:
+        raise DatasetError(path, f"cannot read ({e.strerror or e})") from None
     except Exception as e:  # corrupt / truncated pickle: any unpickling error
         raise DatasetError(path, f"corrupt pickle ({type(e).__name__}: {e})") from None
 

@@ -10,7 +10,7 @@ One pkl per image, a dict with (N ground-truth instances, M predictions):
 * ``gt_handle_visibility`` : (N,) int, 0 = mug handle not visible (scored as y-symmetric)
 * ``pred_class_ids`` (M,), ``pred_bboxes`` (M, 4), ``pred_scores`` (M,), ``pred_RTs`` (M, 4, 4), ``pred_scales`` (M, 3)
 
-Pickles execute code when loaded: load only results you trust.
+Reading admits only builtin and numpy data (:mod:`ivfc_tools.safeload`): a pkl naming any other global is refused.
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import IvfcError
+from ..safeload import UnsafePickleError, loads
 
 GT_FIELDS: dict[str, tuple] = {
     "gt_class_ids": (),
@@ -92,18 +93,21 @@ def validate_result(d, path="<result>") -> dict:
 
 
 def read_result(path) -> dict:
-    """Load and validate one results pkl (ResultsError naming the file if unreadable or malformed)."""
+    """Load and validate one results pkl (ResultsError naming the file if unreadable or malformed; only plain
+    data is unpickled, any other global raises :class:`~ivfc_tools.safeload.UnsafePickleError`)."""
     path = Path(path)
     try:
-        with open(path, "rb") as f:
-            try:
-                d = pickle.load(f)
-            except UnicodeDecodeError:  # Python-2 pickles (original NOCS release)
-                f.seek(0)
-                d = pickle.load(f, encoding="latin1")
+        data = path.read_bytes()
     except OSError as exc:
         raise ResultsError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except Exception as exc:  # any unpickling failure: truncated, not a pickle, missing class
+    try:
+        try:
+            d = loads(data, path, encoding="ASCII")
+        except UnicodeDecodeError:  # Python-2 pickles (original NOCS release)
+            d = loads(data, path, encoding="latin1")
+    except UnsafePickleError:
+        raise
+    except Exception as exc:  # any unpickling failure: truncated, not a pickle
         raise ResultsError(f"{path}: not a readable pickle ({type(exc).__name__}: {exc})") from None
     return validate_result(d, path)
 

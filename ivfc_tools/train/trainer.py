@@ -14,8 +14,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import pickle
 import random
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -24,7 +26,8 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from ..errors import IvfcError
+from ..errors import IvfcError, one_line
+from ..safeload import UnsafePickleError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
 from .losses import compute_losses
 from .model import GIVEPose, ModelConfig
@@ -185,7 +188,13 @@ def pick_device(name: str | None) -> torch.device:
 
 
 def _rng_state() -> dict:
-    st = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """The global RNG states as tensors, ints, floats, strs, lists and dicts (what ``weights_only`` loads)."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, words, py_gauss = random.getstate()
+    st = {"torch": torch.get_rng_state(),
+          "numpy": {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                    "has_gauss": int(has_gauss), "gauss": float(gauss)},
+          "python": {"version": version, "words": list(words), "gauss": py_gauss}}
     if torch.cuda.is_available():
         st["cuda"] = torch.cuda.get_rng_state_all()
     return st
@@ -193,8 +202,10 @@ def _rng_state() -> dict:
 
 def _set_rng_state(st: dict) -> None:
     torch.set_rng_state(st["torch"])
-    np.random.set_state(st["numpy"])
-    random.setstate(st["python"])
+    n = st["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    p = st["python"]
+    random.setstate((p["version"], tuple(p["words"]), p["gauss"]))
     if "cuda" in st and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(st["cuda"])
 
@@ -215,15 +226,38 @@ def _trim_log(path: Path, last_iter: int) -> None:
     os.replace(tmp, path)
 
 
+def _unsafe_globals(path) -> list[str]:
+    """Globals of a torch zip checkpoint outside what ``weights_only`` admits (read, never called); [] if unknown."""
+    try:
+        return list(torch.serialization.get_unsafe_globals_in_checkpoint(path))
+    except Exception:  # not a zip checkpoint (a plain pickle): torch cannot list them
+        return []
+
+
+def _weights_only_reason(e: Exception) -> str:
+    """The specific line of torch's multi-line weights_only error (its next-to-last), else the whole, on one line."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    why = lines[-2] if len(lines) > 2 and lines[0].startswith("Weights only load failed") else one_line(e)
+    return f"refused by torch.load(weights_only=True): {why}"
+
+
 def load_checkpoint(path) -> dict:
-    """A run's checkpoint dict (CPU tensors); TrainError naming the file if unreadable."""
+    """A run's checkpoint dict (CPU tensors), loaded with ``weights_only=True`` (tensors, numbers, strings and
+    containers only, never code); UnsafePickleError / TrainError naming the file if refused or unreadable."""
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # any unpickling failure: missing, truncated, not a torch file
-        raise TrainError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+        with warnings.catch_warnings():  # torch warns (several lines) about pickle protocols it did not write
+            warnings.simplefilter("ignore", UserWarning)
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:  # weights_only refused it: name the global where torch can list it
+        refused = _unsafe_globals(path)
+        if refused:
+            raise UnsafePickleError(path, refused[0]) from None
+        raise TrainError(f"{path}: not a readable checkpoint ({_weights_only_reason(e)})") from None
+    except Exception as e:  # missing, truncated, not a torch file
+        raise TrainError(f"{path}: not a readable checkpoint ({type(e).__name__}: {one_line(e)})") from None
     if not isinstance(ck, dict) or not {"model", "config"} <= set(ck):
         raise TrainError(f"{path}: not an ivfc training checkpoint (no model/config entries)")
     return ck
