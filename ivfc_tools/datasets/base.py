@@ -227,6 +227,7 @@ class Dataset(ABC):
 
     def _load_checked(self, name: str, verify_color: bool) -> Frame | None:
         """:meth:`_load` with every failure recorded in ``skipped`` (None then)."""
+        from ..safeload import UnsafePickleError
         from .io import DatasetError, read_color
 
         try:
@@ -234,6 +235,8 @@ class Dataset(ABC):
             if fr is not None and verify_color:
                 read_color(fr.color_path)
             return fr
+        except UnsafePickleError:  # a hostile file: stop, never skip past it
+            raise
         except DatasetError as e:
             self._skip(e.path, e.problem, "error")
         except Exception as e:  # a reader bug or unforeseen input: skip the frame, loudly, never die halfway

@@ -16,6 +16,7 @@ import math
 import os
 import pickle
 import random
+import re
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -230,7 +231,7 @@ def _unsafe_globals(path) -> list[str]:
     """Globals of a torch zip checkpoint outside what ``weights_only`` admits (read, never called); [] if unknown."""
     try:
         return list(torch.serialization.get_unsafe_globals_in_checkpoint(path))
-    except Exception:  # not a zip checkpoint (a plain pickle): torch cannot list them
+    except Exception:  # not a zip checkpoint (a plain pickle): torch cannot list them, its error message names one
         return []
 
 
@@ -251,8 +252,8 @@ def load_checkpoint(path) -> dict:
         with warnings.catch_warnings():  # torch warns (several lines) about pickle protocols it did not write
             warnings.simplefilter("ignore", UserWarning)
             ck = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:  # weights_only refused it: name the global where torch can list it
-        refused = _unsafe_globals(path)
+    except pickle.UnpicklingError as e:  # weights_only refused it: name the global
+        refused = _unsafe_globals(path) or re.findall(r"GLOBAL ([\w.]+)", str(e))
         if refused:
             raise UnsafePickleError(path, refused[0]) from None
         raise TrainError(f"{path}: not a readable checkpoint ({_weights_only_reason(e)})") from None
