@@ -43,3 +43,11 @@ def open_dataset(name: str, root, split: str, *, cache_dir=None, derive: bool = 
 
 __all__ = ["open_dataset", "Dataset", "Frame", "Instance", "Skip", "DatasetError", "SPLITS", "NocsDataset",
            "Wild6DDataset"]
+
+
+def require_outside(out, root) -> None:
+    """DatasetError unless ``out`` lies outside the dataset folder ``root`` (compared resolved, symlinks
+    followed): no command writes into a dataset."""
+    out_r, root_r = Path(out).resolve(), Path(root).resolve()
+    if out_r == root_r or root_r in out_r.parents:
+        raise DatasetError(out, f"--out must lie outside the dataset directory {root}")

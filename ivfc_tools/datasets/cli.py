@@ -59,15 +59,14 @@ def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64), help="Worker processes.")
 def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir, workers):
     """Write gts-matched or derived labels in SPD _label.pkl format under --out; resumable."""
-    from . import open_dataset
+    from . import open_dataset, require_outside
     from .io import DatasetError
     from .nocs import NocsDataset, cache_labels
 
     if dataset == "wild6d":
         raise click.ClickException("wild6d frames are annotated; there are no labels to derive")
     try:
-        if cache_dir.resolve() == root.resolve() or root.resolve() in cache_dir.resolve().parents:
-            raise DatasetError(cache_dir, "--out must lie outside the dataset directory")
+        require_outside(cache_dir, root)
         ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
                           labels_in_mug_frame=labels_in_mug_frame)
         assert isinstance(ds, NocsDataset)

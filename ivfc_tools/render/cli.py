@@ -10,12 +10,13 @@ from .. import conventions as cv
 from .backends import BACKENDS
 
 
-def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1):
+def _open_frames(dataset, root, split, cache_dir, mug_meta, out, workers: int = 1):
     """(frames, reader skips) of a split, read by ``workers`` processes; ClickException with the reader's
-    one-line message on failure."""
-    from ..datasets import DatasetError, open_dataset
+    one-line message on failure, or if ``out`` lies inside the dataset root."""
+    from ..datasets import DatasetError, open_dataset, require_outside
 
     try:
+        require_outside(out, root)
         ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
         frames = list(ds.frames(progress=True, workers=workers))
     except DatasetError as e:
@@ -68,7 +69,7 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
         raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
     prestart(backend, workers)  # the workers' imports overlap the reading of the split
     loaders = workers if backend == "raycast" else 1  # (GL runs spawn their workers later, fresh)
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, loaders)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out, loaders)
     cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
                        backend=backend, workers=workers,
                        params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
@@ -136,7 +137,7 @@ def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, ba
     if bad or not wanted:
         raise click.BadParameter(f"unknown map(s) {', '.join(bad) or '(none)'}; use ivfc,nocs,ball",
                                  param_hint="--maps")
-    frames, _ = _open_frames(dataset, root, split, cache_dir, mug_meta)
+    frames, _ = _open_frames(dataset, root, split, cache_dir, mug_meta, out)
     try:
         for c in sorted({i.category for f in frames for i in f.instances}):
             load_consensus(Path(priors), c)
