@@ -7,7 +7,9 @@ results pkls, Wild6D annotations and ``mug_meta.pkl`` contain, as Python 2 and 3
 * builtin containers, numbers, strings and bytes (``dict``/``list``/``tuple``/``str``/... need no global;
   ``set``, ``frozenset``, ``complex``, ``bytearray``, ``bytes`` and ``collections.OrderedDict`` do);
 * numpy arrays, dtypes and scalars under the module paths of numpy 1 (``numpy.core``) and numpy 2
-  (``numpy._core``), both mapped to the installed numpy;
+  (``numpy._core``), rebuilt by the installed numpy from checked parts: ``numpy.ndarray`` is never called (with an
+  object dtype and a buffer it would read pointers from the file), a dtype is rebuilt by ``numpy.dtype``'s
+  public constructor (which checks field offsets and object overlaps), array data by ``ndarray.__setstate__``;
 * ``_codecs.encode(text, 'latin1')``, which Python 3 writes for ``bytes`` at protocols 0-2 (array data in a
   protocol-2 pickle), restricted to the latin-1 codec.
 
@@ -16,7 +18,6 @@ Any other global raises :class:`UnsafePickleError` before it is looked up, let a
 """
 from __future__ import annotations
 
-import codecs
 import collections
 import io
 import pickle
@@ -43,10 +44,13 @@ class _Refused(pickle.UnpicklingError):
         super().__init__(f"refused pickle global {name}")
 
 
+_LATIN1 = ("latin1", "latin-1", "iso-8859-1", "iso8859-1", "l1")
+
+
 def _latin1_encode(text, encoding="utf-8", errors="strict"):
     """``_codecs.encode`` as pickles of ``bytes`` use it: a str and the latin-1 codec only."""
-    if not isinstance(text, str) or codecs.lookup(encoding).name != "iso8859-1" or errors != "strict":
-        raise pickle.UnpicklingError(f"_codecs.encode only decodes latin-1 text here, not {encoding!r}")
+    if not isinstance(text, str) or str(encoding).lower().replace("_", "-") not in _LATIN1 or errors != "strict":
+        raise pickle.UnpicklingError(f"_codecs.encode only encodes latin-1 text here, not {encoding!r:.40}")
     return text.encode("latin-1")
 
 
@@ -65,15 +69,120 @@ def _from_latin1(kind):
     return make
 
 
-def _numpy_globals() -> dict[tuple[str, str], object]:
-    core = np._core if hasattr(np, "_core") else np.core  # numpy >= 2 | numpy 1.x, without numpy 2's shim warning
-    found = {"_reconstruct": core.multiarray._reconstruct, "scalar": core.multiarray.scalar,
-             "_frombuffer": core.numeric._frombuffer}
-    out = {("numpy", "ndarray"): np.ndarray, ("numpy", "dtype"): np.dtype}
-    for pkg in ("numpy.core", "numpy._core"):
-        out.update({(f"{pkg}.{'numeric' if n == '_frombuffer' else 'multiarray'}", n): f for n, f in found.items()})
-    return out
+_core = np._core if hasattr(np, "_core") else np.core  # numpy >= 2 | numpy 1.x (avoids numpy 2's shim warning)
 
+
+class _Pending:
+    """A numpy object whose pickle state (the BUILD that follows its constructor call) is still to come."""
+
+    value = None
+
+    def done(self):
+        if self.value is None:
+            raise pickle.UnpicklingError(f"{type(self).__name__.strip('_')} without its pickled state")
+        return self.value
+
+
+class _DType(_Pending):
+    """``numpy.dtype(spec, align, copy)`` + state, rebuilt through numpy's public constructor, which checks field
+    offsets, sizes and object overlaps (numpy's own ``dtype.__setstate__`` takes them unchecked)."""
+
+    def __init__(self, spec, align=False, copy=False):
+        if not isinstance(spec, str):
+            raise pickle.UnpicklingError(f"numpy dtype spec {spec!r:.40} is not a type string")
+        self.base = np.dtype(spec)
+        if self.base.kind in "mM":
+            raise pickle.UnpicklingError("datetime dtypes are not supported")
+        self.value = self.base
+
+    def __setstate__(self, state):
+        if not isinstance(state, tuple) or len(state) not in (8, 9) or state[0] not in (3, 4):
+            raise pickle.UnpicklingError(f"unknown numpy dtype state {state!r:.60}")
+        _, endian, subarray, names, fields, elsize = state[:6]
+        if subarray is not None:
+            base, shape = subarray
+            self.value = np.dtype((_value(base), tuple(int(n) for n in shape)))
+        elif names is not None:
+            entries = [fields[n] for n in names]
+            spec = {"names": list(names), "formats": [_value(e[0]) for e in entries],
+                    "offsets": [int(e[1]) for e in entries], "itemsize": int(elsize)}
+            if any(len(e) > 2 for e in entries):
+                spec["titles"] = [e[2] if len(e) > 2 else None for e in entries]
+            self.value = np.dtype(spec)
+        else:
+            dt = self.base
+            if dt.itemsize == 0 and int(elsize) > 0:  # a flexible type pickled unsized
+                dt = np.dtype(f"{dt.kind}{int(elsize) // (4 if dt.kind == 'U' else 1)}")
+            self.value = dt.newbyteorder(endian) if endian in ("<", ">") else dt
+
+
+class _NDArrayClass:
+    """Stands for ``numpy.ndarray`` in ``_reconstruct(ndarray, ...)``; never callable (``ndarray(shape, object,
+    buffer)`` would turn file bytes into object pointers)."""
+
+
+class _Array(_Pending):
+    """``_reconstruct(ndarray, ...)`` + state ``(version, shape, dtype, is_fortran, data)``, filled by numpy's own
+    ``ndarray.__setstate__`` (it checks the data size; object dtypes take a list) given a checked dtype."""
+
+    def __setstate__(self, state):
+        if not isinstance(state, tuple) or len(state) not in (4, 5):
+            raise pickle.UnpicklingError(f"unknown numpy array state {state!r:.60}")
+        *head, dtype, fortran, data = state
+        a = _core.multiarray._reconstruct(np.ndarray, (0,), b"b")
+        a.__setstate__((*head, _value(dtype), bool(fortran), _finish(data) if isinstance(data, list) else data))
+        self.value = a
+
+
+def _reconstruct(subtype, shape, typecode):
+    if subtype is not _NDArrayClass:
+        raise pickle.UnpicklingError("numpy _reconstruct of a class other than numpy.ndarray")
+    return _Array()
+
+
+def _scalar(dtype, data):
+    dtype = _value(dtype)
+    if dtype.hasobject or not isinstance(data, (bytes, str)):
+        raise pickle.UnpicklingError("numpy scalars hold raw bytes of a non-object dtype here")
+    return _core.multiarray.scalar(dtype, data)
+
+
+def _frombuffer(buf, dtype, shape, order):
+    dtype = _value(dtype)
+    if dtype.hasobject or order not in ("C", "F"):   # (numpy refuses object dtypes from a buffer too)
+        raise pickle.UnpicklingError("numpy _frombuffer of an object dtype or an unknown order")
+    return _core.numeric._frombuffer(buf, dtype, tuple(int(n) for n in shape), order)
+
+
+def _value(x):
+    """A finished numpy object for a pending one (dtype or array); anything else unchanged."""
+    return x.done() if isinstance(x, _Pending) else x
+
+
+def _finish(obj, seen=None):
+    """``obj`` with every pending numpy object inside replaced by its value (containers edited in place, so
+    shared references stay shared; tuples and sets rebuilt)."""
+    seen = {} if seen is None else seen
+    if isinstance(obj, _Pending):
+        return obj.done()
+    if id(obj) in seen:
+        return seen[id(obj)]
+    if isinstance(obj, dict):
+        seen[id(obj)] = obj
+        for k, v in obj.items():
+            obj[k] = _finish(v, seen)
+    elif isinstance(obj, list):
+        seen[id(obj)] = obj
+        obj[:] = [_finish(v, seen) for v in obj]
+    elif isinstance(obj, (tuple, set, frozenset)):
+        items = [_finish(v, seen) for v in obj]
+        if any(a is not b for a, b in zip(items, obj)):
+            obj = type(obj)(items)
+        seen[id(obj)] = obj
+    return obj
+
+
+_NUMPY: dict[str, object] = {"_reconstruct": _reconstruct, "scalar": _scalar, "_frombuffer": _frombuffer}
 
 _ALLOWED: dict[tuple[str, str], object] = {
     **{(m, n): f for m in ("builtins", "__builtin__") for n, f in (
@@ -81,7 +190,10 @@ _ALLOWED: dict[tuple[str, str], object] = {
         ("bytes", _from_latin1(bytes)), ("bytearray", _from_latin1(bytearray)))},
     ("collections", "OrderedDict"): collections.OrderedDict,
     ("_codecs", "encode"): _latin1_encode,
-    **_numpy_globals(),
+    ("numpy", "dtype"): _DType,
+    ("numpy", "ndarray"): _NDArrayClass,
+    **{(f"{pkg}.{'numeric' if n == '_frombuffer' else 'multiarray'}", n): f
+       for pkg in ("numpy.core", "numpy._core") for n, f in _NUMPY.items()},
 }
 
 
@@ -101,7 +213,7 @@ def loads(data: bytes, path="<bytes>", encoding: str = "latin1"):
 
     Other failures (truncated or not a pickle) raise what ``pickle`` raises, for the caller to word."""
     try:
-        return _Unpickler(io.BytesIO(data), encoding=encoding).load()
+        return _finish(_Unpickler(io.BytesIO(data), encoding=encoding).load())
     except _Refused as e:
         raise UnsafePickleError(path, e.name) from None
 

@@ -352,3 +352,29 @@ def test_out_inside_the_dataset_is_refused(ds, base, tmp_path):
     require_outside(tmp_path, root)
     with pytest.raises(DatasetError, match="outside the dataset directory"):
         require_outside(tmp_path / "link", root)
+
+
+class _Reduce:
+    """Pickles as ``fn(*args)`` (+ BUILD ``state``): a crafted numpy object inside a data pickle."""
+
+    def __init__(self, fn, args, state=None):
+        self.rv = (fn, args) if state is None else (fn, args, state)
+
+    def __reduce__(self):
+        return self.rv
+
+
+@pytest.mark.parametrize("crafted", [
+    # numpy.ndarray(shape, object, buffer) reads object pointers from the file's bytes (a crash or worse on access)
+    _Reduce(np.ndarray, ((2,), np.dtype("O"), b"A" * 16)),
+    # an object field at offset 1000 of an 8-byte dtype: numpy's dtype.__setstate__ accepts it unchecked
+    _Reduce(np.dtype, ("V8", False, True), (3, "|", None, ("a",), {"a": (np.dtype("O"), 1000)}, 8, 1, 63)),
+    # a numpy scalar of an object dtype from raw bytes; an array left without its state
+    _Reduce(safeload._core.multiarray.scalar, (np.dtype("O"), b"A" * 8)),
+    _Reduce(safeload._core.multiarray._reconstruct, (np.ndarray, (0,), b"b")),
+], ids=["ndarray-object-buffer", "dtype-object-field-out-of-bounds", "object-scalar", "array-without-state"])
+def test_crafted_numpy_objects_are_rejected_not_built(tmp_path, crafted):
+    p = tmp_path / "bad.pkl"
+    p.write_bytes(pickle.dumps({"rotations": crafted}, protocol=2))
+    with pytest.raises(DatasetError, match="bad.pkl: corrupt pickle"):
+        dio.read_pkl(p)
