@@ -15,7 +15,7 @@ from .labels import read_mug_meta
 from .nocs import SPECS, NocsDataset
 from .wild6d import Wild6DDataset
 
-SPLITS: dict[str, tuple[str, ...]] = {**{k: v.splits for k, v in SPECS.items()}, "wild6d": ("test",)}
+SPLITS: dict[str, tuple[str, ...]] = {**{k: v.layout.splits for k, v in SPECS.items()}, "wild6d": ("test",)}
 
 
 def open_dataset(name: str, root, split: str, *, cache_dir=None, derive: bool = False, mug_meta=None,

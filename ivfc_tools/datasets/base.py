@@ -5,12 +5,18 @@ All readers (REAL275, CAMERA25, Wild6D; synth data uses them too, being written 
 """
 from __future__ import annotations
 
+import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+
+
+def natural_key(name: str) -> list:
+    """Sort key ordering digit runs by value: ``scene_2`` before ``scene_10``."""
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
 
 
 @dataclass

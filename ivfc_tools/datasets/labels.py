@@ -167,7 +167,3 @@ def undo_mug_meta(s, R, t, shift, scale) -> tuple[float, np.ndarray, np.ndarray]
     s0 = float(s) * scale
     return s0, R, np.asarray(t, dtype=np.float64) + s0 * R @ np.asarray(shift)
 
-
-def label_path_in_cache(cache_dir, rel_split_dir: str, frame: str) -> Path:
-    """Cache location of a frame's derived label, mirroring the dataset tree: cache/<Real/train>/<frame>_label.pkl."""
-    return Path(cache_dir) / rel_split_dir / f"{frame}_label.pkl"

@@ -1,12 +1,6 @@
 """REAL275 (``Real/``) and CAMERA25 (``CAMERA/``) readers: one layout logic, two small specs.
 
-Root layout (REFERENCE §2)::
-
-    <root>/Real/{train,test}/scene_N/%04d_{color,depth,mask,coord}.png, %04d_meta.txt[, %04d_label.pkl]
-    <root>/CAMERA/{train,val}/%05d/%04d_*
-    <root>/obj_models/{real_train,real_test}/<name>.obj (+ <name>.txt metric extents)
-    <root>/obj_models/{train,val}/<synset>/<id>/model.obj (+ bbox.txt)
-    <root>/gts/{real_test,val}/results_{real_test,val}_<scene>_<id>.pkl
+Root layout: :mod:`.layout` (``Real/``, ``CAMERA/``, ``obj_models/``, ``gts/``).
 
 Labels per frame, first source found: the frame's SPD ``_label.pkl``; NOCS gts (test/val), matched to the
 mask instances; a cached label under ``cache_dir`` (same tree, e.g. ``cache/Real/train/scene_1/0000_label.pkl``);
@@ -21,8 +15,7 @@ instance absent from the mask is dropped (not visible).
 """
 from __future__ import annotations
 
-import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +23,8 @@ import numpy as np
 from .. import conventions as cv
 from . import derive as dv
 from . import labels as lb
-from .base import Dataset, Frame, Instance, mask_stats
+from .base import Dataset, Frame, Instance, mask_stats, natural_key
+from .layout import CAMERA25, NOCS_COLOR_SUFFIX, REAL275, NocsLayout, cache_label_path, nocs_frame_files
 from .io import DatasetError, image_size, read_coord, read_depth, read_extents_txt, read_mask, read_meta
 
 MAX_BOX_W, MAX_BOX_H = 600, 440
@@ -41,36 +35,17 @@ MIN_DEPTH_PIXELS = 64
 
 @dataclass(frozen=True)
 class NocsSpec:
-    """What differs between REAL275 and CAMERA25."""
+    """What differs between REAL275 and CAMERA25: the name, the file layout, the intrinsics."""
 
     name: str
-    subdir: str  # folder under root
-    splits: tuple[str, ...]
-    gts: dict[str, str]  # split -> gts data name (gts/<data>/results_<data>_<scene>_<id>.pkl)
+    layout: NocsLayout
     K: np.ndarray
-    scene_glob: str  # scene folders under the split
-    model_kind: str  # 'real' | 'camera'
-    model_dirs: dict[str, str] = field(default_factory=dict)  # split -> obj_models/<dir>
-
-    def model_files(self, root: Path, split: str, synset: str | None, model: str) -> tuple[Path, Path]:
-        """(model path, extents file) of a model of this split."""
-        base = root / "obj_models" / self.model_dirs[split]
-        if self.model_kind == "real":
-            return base / f"{model}.obj", base / f"{model}.txt"
-        d = base / str(synset) / model
-        return d / "model.obj", d / "bbox.txt"
 
 
 SPECS: dict[str, NocsSpec] = {
-    "real275": NocsSpec("real275", "Real", ("train", "test"), {"test": "real_test"}, cv.REAL275_K, "scene_*",
-                        "real", {"train": "real_train", "test": "real_test"}),
-    "camera25": NocsSpec("camera25", "CAMERA", ("train", "val"), {"val": "val"}, cv.CAMERA25_K, "[0-9]*",
-                         "camera", {"train": "train", "val": "val"}),
+    "real275": NocsSpec("real275", REAL275, cv.REAL275_K),
+    "camera25": NocsSpec("camera25", CAMERA25, cv.CAMERA25_K),
 }
-
-
-def _natural(s: str):
-    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)]
 
 
 class NocsDataset(Dataset):
@@ -85,14 +60,16 @@ class NocsDataset(Dataset):
 
     def __init__(self, spec: NocsSpec, root, split: str, *, cache_dir=None, derive: bool = False,
                  mug_meta: dict | None = None, labels_in_mug_frame: bool = False, seed: int = 0):
-        if split not in spec.splits:
-            raise DatasetError(Path(root) / spec.subdir, f"unknown {spec.name} split {split!r} "
-                               f"(expected {', '.join(spec.splits)})")
+        L = spec.layout
+        if split not in L.splits:
+            raise DatasetError(Path(root) / L.subdir, f"unknown {spec.name} split {split!r} "
+                               f"(expected {', '.join(L.splits)})")
         super().__init__(root, split)
         self.spec = spec
         self.name = spec.name
-        self.split_dir = self.root / spec.subdir / split
-        self.rel_split = f"{spec.subdir}/{split}"
+        self.layout = L
+        self.split_dir = L.split_dir(self.root, split)
+        self.rel_split = L.rel_split(split)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.derive = derive
         self.mug_meta = mug_meta
@@ -107,26 +84,20 @@ class NocsDataset(Dataset):
     # ------------------------------------------------------------------ listing
     def _list(self):
         names = []
-        for scene in self.split_dir.glob(self.spec.scene_glob):
+        for scene in self.split_dir.glob(self.layout.scene_glob):
             if scene.is_dir():
-                for c in scene.glob("*_color.png"):
-                    names.append(f"{scene.name}/{c.name[: -len('_color.png')]}")
-        return sorted(names, key=_natural)
+                for c in scene.glob("*" + NOCS_COLOR_SUFFIX):
+                    names.append(f"{scene.name}/{c.name[: -len(NOCS_COLOR_SUFFIX)]}")
+        return sorted(names, key=natural_key)
 
     def paths(self, name: str) -> dict[str, Path]:
-        b = self.split_dir / name
-        return {k: Path(f"{b}_{k}.{ext}") for k, ext in
-                (("color", "png"), ("depth", "png"), ("mask", "png"), ("coord", "png"), ("meta", "txt"),
-                 ("label", "pkl"))}
+        return nocs_frame_files(self.split_dir, name)
 
     def gts_path(self, name: str) -> Path | None:
-        data = self.spec.gts.get(self.split)
-        if data is None:
-            return None
-        return self.root / "gts" / data / f"results_{data}_{name.replace('/', '_')}.pkl"
+        return self.layout.gts_path(self.root, self.split, name)
 
     def cache_path(self, name: str) -> Path | None:
-        return None if self.cache_dir is None else lb.label_path_in_cache(self.cache_dir, self.rel_split, name)
+        return None if self.cache_dir is None else cache_label_path(self.cache_dir, self.rel_split, name)
 
     # ------------------------------------------------------------------ loading
     def _load(self, name: str) -> Frame | None:
@@ -223,8 +194,8 @@ class NocsDataset(Dataset):
         rows, skipped = [], []
         for i in self._visible(meta, stats):
             fixed = None
-            if self.spec.model_kind == "real":  # metric model: s is its diagonal, fit R, t only (SPD uses PnP)
-                _, epath = self.spec.model_files(self.root, self.split, meta[i][3], meta[i][2])
+            if self.layout.model_kind == "real":  # metric model: s is its diagonal, fit R, t only (SPD uses PnP)
+                _, epath = self.layout.model_files(self.root, self.split, meta[i][3], meta[i][2])
                 try:
                     fixed = float(np.linalg.norm(read_extents_txt(epath)))
                 except DatasetError as e:
@@ -273,7 +244,7 @@ class NocsDataset(Dataset):
             self._skip(where, f"{n_valid} pixels with valid depth (< {MIN_DEPTH_PIXELS}, SPD filter)", "filter")
             return None
         model, synset = meta[inst_id][2], meta[inst_id][3]
-        mpath, epath = self.spec.model_files(self.root, self.split, synset, model)
+        mpath, epath = self.layout.model_files(self.root, self.split, synset, model)
         if not mpath.is_file():
             self._skip(where, f"model file {mpath} missing")
             return None
@@ -299,7 +270,7 @@ class NocsDataset(Dataset):
                 s, R, t = lb.apply_mug_meta(s, R, t, shift, mscale)
         hv = bool(lab["handle_visibility"][i]) if "handle_visibility" in lab else True
         return Instance(index=i, instance_id=inst_id, class_id=cls, category=cv.category_of(cls), model=model,
-                        model_path=mpath, model_kind=self.spec.model_kind, R=np.asarray(R, np.float64),
+                        model_path=mpath, model_kind=self.layout.model_kind, R=np.asarray(R, np.float64),
                         t=np.asarray(t, np.float64).reshape(3), s=s, size=np.asarray(size, np.float64),
                         bbox_xyxy=box, handle_visible=hv, mug_shift=shift, mug_scale=mscale,
                         visible_pixels=n_valid)

@@ -1,12 +1,7 @@
-"""Wild6D test-set reader (REFERENCE §2).
+"""Wild6D test-set reader.
 
-Layout::
-
-    <root>/test_set/test_list_<cat>.txt         lines .../test_set/<cat>/<seq>/<obj>/rgbd/<n>.jpg
-    <root>/test_set/<cat>/<seq>/<obj>/metadata  JSON, 'K' 9 floats column-major (conventions.wild6d_K)
-    <root>/test_set/<cat>/<seq>/<obj>/images/<n>.jpg, <n>-mask.png (0/255), <n>-depth.png (uint16 mm)
-    <root>/test_set/pkl_annotations/<cat>/<cat>-<seq>-<obj>.pkl  {'annotations': [.. per frame index ..]}
-        (as the public Wild6D loaders read it; <root>/pkl_annotations/ beside test_set/ is accepted too)
+Layout: :mod:`.layout` (``test_set/``; the annotation pkls as the public Wild6D loaders read them, under
+``test_set/pkl_annotations/`` or beside ``test_set/``). Per annotation pkl ``{'annotations': [per frame]}``:
         annotations[int(n)] = {'name', 'class_id', 'rotation' (3, 3), 'translation' (3,) m, 'size' (3,) m}
 
 Frames are portrait 480 wide x 640 high; one object per frame (mask id 1 after ``io.read_mask(.., 'binary')``);
@@ -22,21 +17,17 @@ unchanged) and the y axis used for symmetric classes is untouched. Each repair i
 """
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
 
 from .. import conventions as cv
-from .base import Dataset, Frame, Instance, mask_stats
+from . import layout as lay
+from .base import Dataset, Frame, Instance, mask_stats, natural_key
 from .io import DatasetError, image_size, read_depth, read_json, read_lines, read_mask, read_pkl
 from .nocs import MIN_DEPTH_PIXELS
 
 MIRROR_Z = np.diag([1.0, 1.0, -1.0])
-
-
-def _natural(s: str):
-    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", s)]
 
 
 class Wild6DDataset(Dataset):
@@ -49,9 +40,9 @@ class Wild6DDataset(Dataset):
 
     def __init__(self, root, split: str = "test", *, categories=None, **_ignored):
         if split != "test":
-            raise DatasetError(Path(root) / "test_set", f"unknown wild6d split {split!r} (expected test)")
+            raise DatasetError(lay.wild6d_test_dir(root), f"unknown wild6d split {split!r} (expected test)")
         super().__init__(root, split)
-        self.test_dir = self.root / "test_set"
+        self.test_dir = lay.wild6d_test_dir(self.root)
         if not self.test_dir.is_dir():
             raise DatasetError(self.test_dir, "missing folder")
         self.categories = tuple(categories) if categories else cv.WILD6D_CATEGORIES
@@ -64,30 +55,25 @@ class Wild6DDataset(Dataset):
     def _list(self):
         names, found = [], False
         for cat in self.categories:
-            lst = self.test_dir / f"test_list_{cat}.txt"
+            lst = lay.wild6d_test_list(self.root, cat)
             if not lst.is_file():
                 continue
             found = True
             for ln in read_lines(lst):
                 parts = ln.replace("\\", "/").split("/")
-                if len(parts) < 5 or parts[-5] != cat or parts[-2] not in ("rgbd", "images"):
+                if len(parts) < 5 or parts[-5] != cat or parts[-2] not in lay.WILD6D_IMAGE_DIRS:
                     raise DatasetError(lst, f"line is not .../{cat}/<seq>/<obj>/rgbd/<n>.jpg: {ln!r}")
                 n = parts[-1].rsplit(".", 1)[0]
                 names.append(f"{cat}/{parts[-4]}/{parts[-3]}/{n}")
         if not found:
             raise DatasetError(self.test_dir, "no test_list_<category>.txt file")
-        return sorted(dict.fromkeys(names), key=_natural)
+        return sorted(dict.fromkeys(names), key=natural_key)
 
     def paths(self, name: str) -> dict[str, Path]:
-        cat, seq, obj, n = name.split("/")
-        video = self.test_dir / cat / seq / obj
-        img = video / "images"
-        ann = self.test_dir / "pkl_annotations" / cat / f"{cat}-{seq}-{obj}.pkl"
-        beside = self.root / "pkl_annotations" / cat / ann.name
+        ann, beside = lay.wild6d_annotation_paths(self.root, *name.split("/")[:3])
         if not ann.is_file() and beside.is_file():
             ann = beside
-        return {"color": img / f"{n}.jpg", "mask": img / f"{n}-mask.png", "depth": img / f"{n}-depth.png",
-                "metadata": video / "metadata", "annotation": ann}
+        return {**lay.wild6d_frame_files(self.root, name), "annotation": ann}
 
     def _annotations(self, path: Path) -> list:
         if path not in self._ann:

@@ -1,26 +1,24 @@
-"""Writers of the synthetic data in the REAL275 / CAMERA25 / Wild6D file layouts (REFERENCE §2).
+"""Writers of the synthetic data in the REAL275 / CAMERA25 / Wild6D file layouts.
 
-Tree under the output root (only what the requested layouts need):
+Tree under the output root: the layouts of :mod:`ivfc_tools.datasets.layout` (only what the requested layouts
+need; Wild6D under ``Wild6D/``, its annotation pkls beside ``test_set/``). File contents:
 
-* ``obj_models/{train,val}/<synset>/<model_id>/model.obj`` CAMERA-style: NOCS-normalized (bbox centre 0,
-  diagonal 1), stored z-flipped (vertices * [1, 1, -1], winding reversed) so that a loader applying the z-flip
-  gets the canonical mesh; ``bbox.txt`` 2x3 (row 0 max, row 1 min) of the vertices *as stored in the file*
-  (the file's z-flipped frame; the meshes are bbox-centred, so max = -min in either frame).
-* ``obj_models/{real_train,real_test}/<name>.obj`` REAL-style: metric (m), centred, canonical orientation;
-  ``<name>.txt`` one line of 3 metric extents (points / ||extents|| = NOCS). Names ``<cat>_<colour>_<n>``,
-  n counted per category over both splits (train and test instances are disjoint).
-* ``Real/{train,test}/scene_N/%04d_{color,depth,mask,coord}.png`` + ``_meta.txt`` (``inst_id cls_id name``)
-  + SPD ``_label.pkl``; ``gts/real_test/results_real_test_scene_N_%04d.pkl``. Depth uint16 mm with mild
-  sensor noise (sigma 1 mm) and a few holes (0).
-* ``CAMERA/{train,val}/%05d/%04d_*`` (3-channel depth, exact, 32001 = none; ``_meta.txt``
-  ``inst_id cls_id synset model_id``); ``gts/val/results_val_%05d_%04d.pkl``.
-* ``Wild6D/test_set/test_list_<cat>.txt`` (lines ``test_set/<cat>/<seq>/<obj>/rgbd/<n>.jpg``),
-  ``Wild6D/test_set/<cat>/<seq>/<obj>/images/<n>.jpg|<n>-mask.png|<n>-depth.png``, per-video ``metadata``
-  JSON (``K`` 9 floats column-major, ``w`` 480, ``h`` 640), depth exact uint16 mm, ``Wild6D/pkl_annotations/<cat>/<cat>-<seq>-<obj>.pkl``
-  = {'annotations': [per frame n: {name, class_id, rotation, translation, size (metric extents)}]}. One object
-  per video (a real_test model; ``name`` is its model name). Videos whose (category index in
-  conventions.WILD6D_CATEGORIES + video index) is odd store the rotation with its third column negated (det = -1, the real data's quirk); readers recover R by negating
-  column 2 again.
+* CAMERA models: NOCS-normalized (bbox centre 0, diagonal 1), stored z-flipped (vertices * [1, 1, -1], winding
+  reversed) so that a loader applying the z-flip gets the canonical mesh; ``bbox.txt`` 2x3 (row 0 max, row 1
+  min) of the vertices *as stored in the file* (the file's z-flipped frame; the meshes are bbox-centred, so
+  max = -min in either frame).
+* REAL models: metric (m), centred, canonical orientation; ``<name>.txt`` one line of 3 metric extents
+  (points / ||extents|| = NOCS). Names ``<cat>_<colour>_<n>``, n counted per category over both splits (train
+  and test instances are disjoint).
+* REAL275 frames: ``_meta.txt`` lines ``inst_id cls_id name``, SPD ``_label.pkl``, gts for the test split.
+  Depth uint16 mm with mild sensor noise (sigma 1 mm) and a few holes (0).
+* CAMERA25 frames: 3-channel depth, exact, 32001 = none; ``_meta.txt`` lines ``inst_id cls_id synset
+  model_id``; gts for the val split.
+* Wild6D: per-video ``metadata`` JSON (``K`` 9 floats column-major, ``w`` 480, ``h`` 640), depth exact uint16
+  mm, annotation pkl = {'annotations': [per frame n: {name, class_id, rotation, translation, size (metric
+  extents)}]}. One object per video (a real_test model; ``name`` is its model name). Videos whose (category
+  index in conventions.WILD6D_CATEGORIES + video index) is odd store the rotation with its third column
+  negated (det = -1, the real data's quirk); readers recover R by negating column 2 again.
 
 Label/gts contents: ``_label.pkl`` class_ids (N,) int, bboxes (N, 4) [y1, x1, y2, x2] int (x2/y2 exclusive),
 scales (N,) s = metric bbox diagonal, rotations (N, 3, 3), translations (N, 3) m, instance_ids, model_list;
@@ -39,6 +37,8 @@ import numpy as np
 from PIL import Image
 
 from .. import conventions as cv
+from ..datasets import layout as lay
+from ..datasets.layout import CAMERA25, REAL275
 from . import appearance, scene
 
 LAYOUTS = ("real275", "camera25", "wild6d")
@@ -93,33 +93,36 @@ def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
 
 
 def write_camera_model(root: Path, split: str, model: scene.Model) -> None:
-    """obj_models/<split>/<synset>/<id>/model.obj (z-flipped NOCS) + bbox.txt (file frame, max row, min row)."""
-    d = root / "obj_models" / split / cv.SYNSETS[model.category] / model.name
-    d.mkdir(parents=True, exist_ok=True)
+    """CAMERA25 model of ``split`` (train | val): model.obj (z-flipped NOCS) + bbox.txt (file frame, max row, min
+    row)."""
+    obj, bbox = CAMERA25.model_files(root, split, cv.SYNSETS[model.category], model.name)
+    obj.parent.mkdir(parents=True, exist_ok=True)
     v = np.asarray(model.mesh.vertices) * np.array([1.0, 1.0, -1.0])
-    write_obj(d / "model.obj", v, np.asarray(model.mesh.faces)[:, ::-1])
+    write_obj(obj, v, np.asarray(model.mesh.faces)[:, ::-1])
     bb = np.stack([v.max(0), v.min(0)])
-    (d / "bbox.txt").write_text("\n".join(" ".join(_fmt(x) for x in row) for row in bb) + "\n")
+    bbox.write_text("\n".join(" ".join(_fmt(x) for x in row) for row in bb) + "\n")
 
 
 def write_real_model(root: Path, split: str, model: scene.Model) -> None:
-    """obj_models/<split>/<name>.obj (metric, centred, canonical) + <name>.txt (3 metric extents)."""
-    d = root / "obj_models" / split
-    d.mkdir(parents=True, exist_ok=True)
+    """REAL275 model of ``split`` (train | test): <name>.obj (metric, centred, canonical) + <name>.txt (3 metric
+    extents)."""
+    obj, txt = REAL275.model_files(root, split, None, model.name)
+    obj.parent.mkdir(parents=True, exist_ok=True)
     v = np.asarray(model.mesh.vertices) * model.diagonal
-    write_obj(d / f"{model.name}.obj", v, np.asarray(model.mesh.faces))
+    write_obj(obj, v, np.asarray(model.mesh.faces))
     ext = v.max(0) - v.min(0)
-    (d / f"{model.name}.txt").write_text(" ".join(_fmt(x) for x in ext) + "\n")
+    txt.write_text(" ".join(_fmt(x) for x in ext) + "\n")
 
 
 # ------------------------------------------------------------------------------------------ models
 def make_models(seed: int, sc: Scale, layouts) -> dict[str, list[scene.Model]]:
-    """Model pools per split: 'real_train', 'real_test' (REAL names), 'train', 'val' (CAMERA ids)."""
+    """Model pools keyed by their ``obj_models/`` folder (REAL275 / CAMERA25 ``model_dirs``): REAL names in
+    'real_train', 'real_test', CAMERA ids in 'train', 'val'."""
     pools: dict[str, list[scene.Model]] = {}
     if "real275" in layouts or "wild6d" in layouts:
         rng = np.random.default_rng([seed, 10])
         counter = {c: 0 for c in cv.CATEGORIES}
-        for split in ("real_train", "real_test"):
+        for split in (REAL275.model_dirs[s] for s in REAL275.splits):
             pools[split] = []
             for _ in range(sc.real_models):
                 for cat in cv.CATEGORIES:
@@ -129,7 +132,7 @@ def make_models(seed: int, sc: Scale, layouts) -> dict[str, list[scene.Model]]:
                     pools[split].append(m)
     if "camera25" in layouts:
         rng = np.random.default_rng([seed, 11])
-        for split, n in (("train", sc.cam_models_train), ("val", sc.cam_models_val)):
+        for split, n in zip((CAMERA25.model_dirs[s] for s in CAMERA25.splits), (sc.cam_models_train, sc.cam_models_val)):
             pools[split] = []
             for _ in range(n):
                 for cat in cv.CATEGORIES:
@@ -205,15 +208,16 @@ def _gts(fd: scene.FrameData, image_path: str) -> dict:
     }
 
 
-def _write_nocs_frame(prefix: Path, fd: scene.FrameData, depth_png: np.ndarray, meta_lines: list[str],
+def _write_nocs_frame(P: dict[str, Path], fd: scene.FrameData, depth_png: np.ndarray, meta_lines: list[str],
                       label: dict) -> None:
-    write_png(Path(f"{prefix}_color.png"), fd.rgb)
-    write_png(Path(f"{prefix}_depth.png"), depth_png)
+    """The files of one frame; ``P``: layout.nocs_frame_files of it."""
+    write_png(P["color"], fd.rgb)
+    write_png(P["depth"], depth_png)
     m = np.clip(fd.inst, 0, 255).astype(np.uint8)
-    write_png(Path(f"{prefix}_mask.png"), np.repeat(m[..., None], 3, axis=2))
-    write_png(Path(f"{prefix}_coord.png"), cv.encode_coord(fd.coords, fd.inst != cv.MASK_BACKGROUND))
-    Path(f"{prefix}_meta.txt").write_text("".join(line + "\n" for line in meta_lines))
-    write_pkl(Path(f"{prefix}_label.pkl"), label)
+    write_png(P["mask"], np.repeat(m[..., None], 3, axis=2))
+    write_png(P["coord"], cv.encode_coord(fd.coords, fd.inst != cv.MASK_BACKGROUND))
+    P["meta"].write_text("".join(line + "\n" for line in meta_lines))
+    write_pkl(P["label"], label)
 
 
 class Writer:
@@ -238,20 +242,18 @@ class Writer:
     def nocs_scene(self, kind: str, split: str, si: int, n_frames: int) -> int:
         """Render and write scene ``si`` (n_frames views) of a REAL275 ('real') or CAMERA25 ('camera') split."""
         real = kind == "real"
-        pool_name = {("real", "train"): "real_train", ("real", "test"): "real_test"}.get((kind, split), split)
+        L = REAL275 if real else CAMERA25
+        pool_name = L.model_dirs[split]
         K = cv.REAL275_K if real else cv.CAMERA25_K
-        test = split in ("test", "val")
+        test = split in L.gts  # the split with gts (REAL275 test, CAMERA25 val)
         sid = _SPLIT_SEEDS[("real_" if real else "cam_") + split]
         self.renderer.resize(*cv.NOCS_IMAGE_SIZE)
         rng = np.random.default_rng([self.seed, sid, si])
         bg = self._background(rng)
         placed = _scene_objects(self.pools[pool_name], rng, bg, fixed_size=real, all_categories=real and test)
         lights, ambient = appearance.sample_lights(rng)
-        if real:
-            sdir = self.root / "Real" / split / f"scene_{si + 1}"
-        else:
-            sdir = self.root / "CAMERA" / split / f"{si:05d}"
-        sdir.mkdir(parents=True, exist_ok=True)
+        split_dir, scene_name = L.split_dir(self.root, split), L.scene(si)
+        (split_dir / scene_name).mkdir(parents=True, exist_ok=True)
         for fi in range(n_frames):
             R_cw, c = scene.sample_camera(placed, K, *cv.NOCS_IMAGE_SIZE, rng)
             fd = scene.render_frame(self.renderer, placed, bg, lights, ambient, R_cw, c, K, rng)
@@ -263,17 +265,13 @@ class Writer:
                 meta = [f"{i.placed.inst_id} {m.class_id} {cv.SYNSETS[m.category]} {m.name}"
                         for i, m in zip(fd.instances, ms)]
                 depth_png = cv.encode_camera_depth(np.clip(np.rint(fd.depth * 1000), 0, 65535))
-            _write_nocs_frame(sdir / f"{fi:04d}", fd, depth_png, meta, _label(fd, [m.name for m in ms], test))
+            name = lay.nocs_frame_name(scene_name, fi)
+            _write_nocs_frame(lay.nocs_frame_files(split_dir, name), fd, depth_png, meta,
+                              _label(fd, [m.name for m in ms], test))
             if test:
-                gdir = self.root / "gts" / ("real_test" if real else "val")
-                gdir.mkdir(parents=True, exist_ok=True)
-                if real:
-                    name = f"results_real_test_scene_{si + 1}_{fi:04d}.pkl"
-                    image_path = f"data/real/test/scene_{si + 1}/{fi:04d}"
-                else:
-                    name = f"results_val_{si:05d}_{fi:04d}.pkl"
-                    image_path = f"data/camera/val/{si:05d}/{fi:04d}"
-                write_pkl(gdir / name, _gts(fd, image_path))
+                gp = L.gts_path(self.root, split, name)
+                gp.parent.mkdir(parents=True, exist_ok=True)
+                write_pkl(gp, _gts(fd, L.gts_image_path(split, name)))
             self._tick()
         return n_frames
 
@@ -282,9 +280,9 @@ class Writer:
         n_videos, n_frames = self.sc.wild6d
         w, h = cv.WILD6D_IMAGE_SIZE
         self.renderer.resize(w, h)
-        base = self.root / "Wild6D"
+        base = self.root / lay.WILD6D_SUBDIR
         cat = cv.WILD6D_CATEGORIES[ci]
-        pool = [m for m in self.pools["real_test"] if m.category == cat]
+        pool = [m for m in self.pools[REAL275.model_dirs["test"]] if m.category == cat]
         lines = []
         for vi in range(n_videos):
             rng = np.random.default_rng([self.seed, _SPLIT_SEEDS["wild6d"], ci, vi])
@@ -295,9 +293,9 @@ class Writer:
             lights, ambient = appearance.sample_lights(rng)
             f = rng.uniform(560.0, 620.0)
             K = np.array([[f, 0, w / 2 + rng.normal(0, 2)], [0, f, h / 2 + rng.normal(0, 2)], [0, 0, 1.0]])
-            vdir = base / "test_set" / cat / seq / obj
-            (vdir / "images").mkdir(parents=True, exist_ok=True)
-            (vdir / "metadata").write_text(json.dumps({"K": [float(x) for x in K.T.ravel()], "w": w, "h": h,
+            meta_path = lay.wild6d_metadata(base, cat, seq, obj)
+            lay.wild6d_frame_files(base, f"{cat}/{seq}/{obj}/0")["color"].parent.mkdir(parents=True, exist_ok=True)  # images/
+            meta_path.write_text(json.dumps({"K": [float(x) for x in K.T.ravel()], "w": w, "h": h,
                                                        "fps": 30}))
             mirror = (ci + vi) % 2 == 1
             az0, sweep = rng.uniform(0, 2 * np.pi), rng.uniform(np.pi / 2, np.pi)
@@ -310,13 +308,13 @@ class Writer:
                                           np.radians(el0 + 10 * np.sin(2 * np.pi * a)), az0 + sweep * a,
                                           np.radians(rng.normal(0, 3)))
                 fd = scene.render_frame(self.renderer, placed, bg, lights, ambient, R_cw, c, K, rng)
-                n = f"{fi:04d}"
-                img = vdir / "images"
-                Image.fromarray(fd.rgb).save(img / f"{n}.jpg", format="JPEG", quality=90)
+                name = f"{cat}/{seq}/{obj}/{fi:04d}"
+                P = lay.wild6d_frame_files(base, name)
+                Image.fromarray(fd.rgb).save(P["color"], format="JPEG", quality=90)
                 msk = np.where(fd.inst != cv.MASK_BACKGROUND, 255, 0).astype(np.uint8)
-                write_png(img / f"{n}-mask.png", np.repeat(msk[..., None], 3, axis=2))
-                write_png(img / f"{n}-depth.png", np.clip(np.rint(fd.depth * 1000), 0, 65535).astype(np.uint16))
-                lines.append(f"test_set/{cat}/{seq}/{obj}/rgbd/{n}.jpg")
+                write_png(P["mask"], np.repeat(msk[..., None], 3, axis=2))
+                write_png(P["depth"], np.clip(np.rint(fd.depth * 1000), 0, 65535).astype(np.uint16))
+                lines.append(lay.wild6d_list_line(name))
                 p = placed[0]
                 s, R, t = scene.object_pose(p, R_cw, c)
                 R_st = R.copy()
@@ -326,11 +324,12 @@ class Writer:
                              "translation": np.asarray(t, dtype=np.float64),
                              "size": s * cv.nocs_extents(model.mesh.vertices)})
                 self._tick()
-            pdir = base / "pkl_annotations" / cat
-            pdir.mkdir(parents=True, exist_ok=True)
-            write_pkl(pdir / f"{cat}-{seq}-{obj}.pkl", {"annotations": anns})
-        (base / "test_set").mkdir(parents=True, exist_ok=True)
-        (base / "test_set" / f"test_list_{cat}.txt").write_text("".join(x + "\n" for x in lines))
+            ann_path = lay.wild6d_annotation_paths(base, cat, seq, obj)[1]
+            ann_path.parent.mkdir(parents=True, exist_ok=True)
+            write_pkl(ann_path, {"annotations": anns})
+        test_list = lay.wild6d_test_list(base, cat)
+        test_list.parent.mkdir(parents=True, exist_ok=True)
+        test_list.write_text("".join(x + "\n" for x in lines))
         return n_videos * n_frames
 
     def close(self) -> None:
@@ -341,10 +340,10 @@ def work_units(sc: Scale, layouts) -> list[tuple]:
     """Independent units of work in a fixed order: ('nocs', kind, split, scene, n_frames) | ('wild6d', ci)."""
     units: list[tuple] = []
     if "real275" in layouts:
-        for split, (n_sc, n_fr) in (("train", sc.real_train), ("test", sc.real_test)):
+        for split, (n_sc, n_fr) in zip(REAL275.splits, (sc.real_train, sc.real_test)):
             units += [("nocs", "real", split, si, n_fr) for si in range(n_sc)]
     if "camera25" in layouts:
-        for split, (n_sc, n_fr) in (("train", sc.cam_train), ("val", sc.cam_val)):
+        for split, (n_sc, n_fr) in zip(CAMERA25.splits, (sc.cam_train, sc.cam_val)):
             units += [("nocs", "camera", split, si, n_fr) for si in range(n_sc)]
     if "wild6d" in layouts:
         units += [("wild6d", ci) for ci in range(len(cv.WILD6D_CATEGORIES))]
@@ -385,12 +384,12 @@ def generate(root: Path, scale: str, seed: int, layouts, progress=None, workers:
     sc = SCALES[scale]
     root = Path(root)
     pools = make_models(seed, sc, layouts)
-    for split in ("real_train", "real_test"):
-        if split in pools and ("real275" in layouts or split == "real_test"):
-            for m in pools[split]:
+    for split in REAL275.splits:  # Wild6D alone needs the test models only
+        if REAL275.model_dirs[split] in pools and ("real275" in layouts or split == "test"):
+            for m in pools[REAL275.model_dirs[split]]:
                 write_real_model(root, split, m)
-    for split in ("train", "val"):
-        for m in pools.get(split, []):
+    for split in CAMERA25.splits:
+        for m in pools.get(CAMERA25.model_dirs[split], []):
             write_camera_model(root, split, m)
     units = work_units(sc, layouts)
     if workers <= 1 or len(units) < 2:

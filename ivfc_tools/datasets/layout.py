@@ -1,0 +1,142 @@
+"""Path builders of the REAL275, CAMERA25 and Wild6D file layouts, used by the readers and the synth writers.
+
+Every layout path is spelled here once (as bop_toolkit's ``dataset_params`` path templates serve its readers
+and writers alike)::
+
+    <root>/Real/{train,test}/scene_N/%04d_{color,depth,mask,coord}.png, %04d_meta.txt[, %04d_label.pkl]
+    <root>/CAMERA/{train,val}/%05d/%04d_*
+    <root>/obj_models/{real_train,real_test}/<name>.obj (+ <name>.txt metric extents)
+    <root>/obj_models/{train,val}/<synset>/<id>/model.obj (+ bbox.txt)
+    <root>/gts/{real_test,val}/results_{real_test,val}_<scene>_<id>.pkl
+
+    <root>/test_set/test_list_<cat>.txt         lines .../test_set/<cat>/<seq>/<obj>/rgbd/<n>.jpg
+    <root>/test_set/<cat>/<seq>/<obj>/metadata  JSON, 'K' 9 floats column-major
+    <root>/test_set/<cat>/<seq>/<obj>/images/<n>.jpg, <n>-mask.png, <n>-depth.png
+    <root>/test_set/pkl_annotations/<cat>/<cat>-<seq>-<obj>.pkl   (or <root>/pkl_annotations/..., beside test_set/)
+
+A NOCS frame name is ``<scene>/<%04d>`` relative to its split folder; a Wild6D frame name is
+``<cat>/<seq>/<obj>/<n>``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+NOCS_FILES: tuple[tuple[str, str], ...] = (("color", "png"), ("depth", "png"), ("mask", "png"), ("coord", "png"),
+                                           ("meta", "txt"), ("label", "pkl"))
+"""(kind, extension) of the per-frame files ``<frame>_<kind>.<ext>`` of a NOCS split."""
+NOCS_COLOR_SUFFIX = "_color.png"
+
+
+def nocs_frame_files(split_dir, name: str) -> dict[str, Path]:
+    """{kind: ``<split_dir>/<name>_<kind>.<ext>``} for every kind of :data:`NOCS_FILES`."""
+    b = Path(split_dir) / name
+    return {k: Path(f"{b}_{k}.{ext}") for k, ext in NOCS_FILES}
+
+
+def nocs_frame_name(scene: str, index: int) -> str:
+    """Frame name ``<scene>/%04d``."""
+    return f"{scene}/{index:04d}"
+
+
+@dataclass(frozen=True)
+class NocsLayout:
+    """The folders of REAL275 (``Real/``) or CAMERA25 (``CAMERA/``)."""
+
+    subdir: str  # folder under root
+    splits: tuple[str, ...]
+    gts: dict[str, str]  # split -> gts data name (gts/<data>/results_<data>_<scene>_<id>.pkl)
+    scene_glob: str  # scene folders under the split
+    model_kind: str  # 'real' | 'camera'
+    model_dirs: dict[str, str]  # split -> obj_models/<dir>
+
+    def split_dir(self, root, split: str) -> Path:
+        return Path(root) / self.subdir / split
+
+    def rel_split(self, split: str) -> str:
+        """``<subdir>/<split>``, the split folder relative to the root."""
+        return f"{self.subdir}/{split}"
+
+    def scene(self, index: int) -> str:
+        """Scene folder name of the 0-based ``index``: ``scene_<index + 1>`` (REAL275) or ``%05d`` (CAMERA25)."""
+        return f"scene_{index + 1}" if self.model_kind == "real" else f"{index:05d}"
+
+    def gts_path(self, root, split: str, name: str) -> Path | None:
+        """NOCS gts pkl of frame ``name`` (None for a split without gts)."""
+        data = self.gts.get(split)
+        if data is None:
+            return None
+        return Path(root) / "gts" / data / f"results_{data}_{name.replace('/', '_')}.pkl"
+
+    def gts_image_path(self, split: str, name: str) -> str:
+        """The ``image_path`` entry of a gts pkl, as in the NOCS release (``data/real/test/scene_1/0000``)."""
+        return f"data/{self.model_kind}/{split}/{name}"
+
+    def models_dir(self, root, split: str) -> Path:
+        return Path(root) / "obj_models" / self.model_dirs[split]
+
+    def model_files(self, root, split: str, synset: str | None, model: str) -> tuple[Path, Path]:
+        """(model path, extents file) of a model of this split."""
+        base = self.models_dir(root, split)
+        if self.model_kind == "real":
+            return base / f"{model}.obj", base / f"{model}.txt"
+        d = base / str(synset) / model
+        return d / "model.obj", d / "bbox.txt"
+
+
+REAL275 = NocsLayout("Real", ("train", "test"), {"test": "real_test"}, "scene_*", "real",
+                     {"train": "real_train", "test": "real_test"})
+CAMERA25 = NocsLayout("CAMERA", ("train", "val"), {"val": "val"}, "[0-9]*", "camera",
+                      {"train": "train", "val": "val"})
+
+
+def cache_label_path(cache_dir, rel_split: str, name: str) -> Path:
+    """Cache location of a frame's label, mirroring the dataset tree: ``<cache>/Real/train/<frame>_label.pkl``."""
+    return nocs_frame_files(Path(cache_dir) / rel_split, name)["label"]
+
+
+# ------------------------------------------------------------------------------------------------ Wild6D
+WILD6D_SUBDIR = "Wild6D"
+"""Folder of the Wild6D layout in a synth output root."""
+WILD6D_TEST = "test_set"
+WILD6D_IMAGE_DIRS = ("rgbd", "images")
+"""Folder names a test-list line may have before ``<n>.jpg`` (the release lists ``rgbd``; files are in ``images``)."""
+
+
+def wild6d_test_dir(root) -> Path:
+    return Path(root) / WILD6D_TEST
+
+
+def wild6d_test_list(root, cat: str) -> Path:
+    return wild6d_test_dir(root) / f"test_list_{cat}.txt"
+
+
+def wild6d_list_line(name: str) -> str:
+    """Test-list line of frame ``<cat>/<seq>/<obj>/<n>``: ``test_set/<cat>/<seq>/<obj>/rgbd/<n>.jpg``."""
+    cat, seq, obj, n = name.split("/")
+    return f"{WILD6D_TEST}/{cat}/{seq}/{obj}/{WILD6D_IMAGE_DIRS[0]}/{n}.jpg"
+
+
+def wild6d_video_dir(root, cat: str, seq: str, obj: str) -> Path:
+    return wild6d_test_dir(root) / cat / seq / obj
+
+
+def wild6d_metadata(root, cat: str, seq: str, obj: str) -> Path:
+    """Per-video JSON (``K`` 9 floats column-major)."""
+    return wild6d_video_dir(root, cat, seq, obj) / "metadata"
+
+
+def wild6d_annotation_paths(root, cat: str, seq: str, obj: str) -> tuple[Path, Path]:
+    """(``test_set/pkl_annotations/...pkl``, the same beside ``test_set/``) of a video; readers take the first
+    that exists; the synth writer writes the second."""
+    rel = Path("pkl_annotations") / cat / f"{cat}-{seq}-{obj}.pkl"
+    return wild6d_test_dir(root) / rel, Path(root) / rel
+
+
+def wild6d_frame_files(root, name: str) -> dict[str, Path]:
+    """{'color', 'mask', 'depth', 'metadata'} paths of frame ``<cat>/<seq>/<obj>/<n>`` (annotation: see
+    :func:`wild6d_annotation_paths`)."""
+    cat, seq, obj, n = name.split("/")
+    img = wild6d_video_dir(root, cat, seq, obj) / "images"
+    return {"color": img / f"{n}.jpg", "mask": img / f"{n}-mask.png", "depth": img / f"{n}-depth.png",
+            "metadata": wild6d_metadata(root, cat, seq, obj)}
