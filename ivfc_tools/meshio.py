@@ -16,7 +16,6 @@ Model kinds (``kind`` argument of :func:`load_nocs_mesh`):
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
@@ -182,13 +181,3 @@ def nocs_points(mesh: trimesh.Trimesh, rng: np.random.Generator, n_dense: int = 
     mid = farthest_point_sampling(dense, n_mid, seed=int(rng.integers(2**31)))
     return farthest_point_sampling(mid, n_out, seed=int(rng.integers(2**31)))
 
-
-def file_sha256(path, chunk: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file's bytes (for manifests)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(os.fspath(path), "rb") as fh:
-        for block in iter(lambda: fh.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()

@@ -13,8 +13,6 @@ t' = t - s R shift, s' = s / scale (R unchanged); :func:`apply_mug_meta` / :func
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from .. import conventions as cv

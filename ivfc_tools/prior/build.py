@@ -25,7 +25,8 @@ from tqdm import tqdm
 
 from ..errors import IvfcError
 from ..conventions import CATEGORIES
-from ..meshio import farthest_point_sampling, file_sha256
+from ..fsutil import atomic_path, file_sha256, package_versions, write_text
+from ..meshio import farthest_point_sampling
 from . import chamfer, consensus, loading, report
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
@@ -69,19 +70,6 @@ def import_spd_priors(spd: dict, categories, mug_frame: str = "nocs") -> dict[st
     """SPD priors {category: (n, 3)} -> the priors used: ``mug_frame`` nocs re-centres the mug to the NOCS
     bbox frame (:func:`recentre_to_nocs`), spd keeps SPD's mug_meta frame; other categories unchanged."""
     return {c: recentre_to_nocs(spd[c]) if (c == "mug" and mug_frame == "nocs") else spd[c] for c in categories}
-
-
-def _versions() -> dict:
-    import importlib.metadata as md
-    import platform
-
-    out = {"python": platform.python_version()}
-    for name in ("numpy", "scipy", "trimesh", "open3d", "open3d-cpu", "pymeshlab", "torch", "ivfc"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            pass
-    return out
 
 
 def _write_ply(path, mesh: trimesh.Trimesh) -> None:
@@ -212,10 +200,9 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         bar.close()
         for c in cats:
             priors[c] = spd_ae.category_prior(model, clouds[c].dense, n_in=ae_n_in)
-        tmp = out / ".spd_ae.pt.tmp"
-        torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
-                    "categories": cats, "losses": losses}, tmp)
-        os.replace(tmp, out / "spd_ae.pt")
+        with atomic_path(out / "spd_ae.pt") as tmp:
+            torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
+                        "categories": cats, "losses": losses}, tmp)
         extra["final_loss"] = losses[-1] if losses else None
 
     reports = {}
@@ -227,7 +214,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         reports[c] = rep
     missing = [c for c in categories if c not in priors]
     for c in missing:  # a category with no usable mesh: report what was skipped, keep any older outputs
-        (out / f"{c}.skipped.json").write_text(json.dumps(
+        write_text(out / f"{c}.skipped.json", json.dumps(
             {"category": c, "instances_skipped": clouds[c].skipped if c in clouds else []}, indent=2) + "\n")
 
     manifest = {
@@ -238,7 +225,8 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                                                "ae_emb": ae_emb, "ae_width": ae_width}
                                               if method == "spd-ae" else {})},
         "inputs": inputs,
-        "versions": _versions(),
+        "versions": package_versions(("numpy", "scipy", "trimesh", "open3d", "open3d-cpu", "pymeshlab", "torch",
+                                      "ivfc"), python=True),
         "categories": {c: {"instances_used": len(reports[c]["instances_used"]),
                            "instances_skipped": len(reports[c]["instances_skipped"]),
                            "watertight": reports[c]["watertight"], "manifold": reports[c]["manifold"],
@@ -248,7 +236,5 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         "categories_without_prior": missing,
         **extra,
     }
-    tmp = out / ".manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, out / "manifest.json")
+    write_text(out / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     return manifest

@@ -16,6 +16,7 @@ import numpy as np
 from PIL import Image
 
 from .. import conventions as cv
+from .. import fsutil
 from .maps import ball_coords
 
 MAP_DIRS = {"ivfc": "IVFC", "nocs": "NOCS", "ball": "Ball"}
@@ -43,9 +44,8 @@ def encode_givepose(coords: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def _save_png(path: Path, img: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    Image.fromarray(img).save(tmp, format="PNG", compress_level=1)
-    os.replace(tmp, path)
+    with fsutil.atomic_path(path) as tmp:
+        Image.fromarray(img).save(tmp, format="PNG", compress_level=1)
 
 
 def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: float = 0.5, progress: bool = True):

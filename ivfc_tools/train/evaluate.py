@@ -18,7 +18,6 @@ Output ``OUT/results/results_<frame key>.pkl`` (frame key = frame path with '/' 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +27,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from .. import conventions as cv
+from .. import fsutil
 from .data import ShardDataset, collate, is_symmetric
 from .geometry import rotation_error_deg
 from .metrics import evaluate
@@ -176,12 +176,8 @@ def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_
         inst_rows = {"untrained": rows["untrained"]["instance_accuracy"], what: inst}
     else:
         inst_rows = {what: inst}
-    tmp = out / "instances.json.tmp"
-    tmp.write_text(json.dumps(inst_rows, indent=1) + "\n")
-    os.replace(tmp, out / "instances.json")
-    tmp = out / "eval.json.tmp"
-    tmp.write_text(json.dumps({"checkpoint": str(checkpoint), "shards": ds.shards, "untrained": untrained,
+    fsutil.write_text(out / "instances.json", json.dumps(inst_rows, indent=1) + "\n")
+    fsutil.write_text(out / "eval.json", json.dumps({"checkpoint": str(checkpoint), "shards": ds.shards, "untrained": untrained,
                                "instances": len(preds), "frames": len(per_frame), "note": GT_SCALE_NOTE},
                               indent=1) + "\n")
-    os.replace(tmp, out / "eval.json")
     return metrics

@@ -7,8 +7,9 @@ curves), ``OUT/oracle.md`` (table) and ``OUT/oracle.png`` (mAP vs rotation thres
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from .. import fsutil
 
 from .evaluate import evaluate_checkpoint
 from .report import markdown
@@ -42,9 +43,8 @@ def plot_oracle(metrics: dict[str, dict], path) -> None:
         ax.legend()
     fig.suptitle("Pose from ground-truth coordinate maps (oracle pose head)")
     fig.tight_layout()
-    tmp = Path(str(path) + ".tmp")
-    fig.savefig(tmp, format="png", dpi=100)
-    os.replace(tmp, path)
+    with fsutil.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
 
 
@@ -62,13 +62,9 @@ def run_oracle(shards, test, out, maps=MAPS, progress: bool = True, **train_opti
     first, *rest = maps
     text = markdown(metrics[first], title="Oracle: pose from GT maps (same budget, scale-agnostic)",
                     name=f"GT {first}", rows={f"GT {m}": metrics[m] for m in rest})
-    tmp = out / "oracle.md.tmp"
-    tmp.write_text(text + "\n")
-    os.replace(tmp, out / "oracle.md")
+    fsutil.write_text(out / "oracle.md", text + "\n")
     doc = {m: {"scale_agnostic": met["scale_agnostic"]["mean"], "curves": met["curves"]["scale_agnostic"]}
            for m, met in metrics.items()}
-    tmp = out / "oracle.json.tmp"
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, out / "oracle.json")
+    fsutil.write_text(out / "oracle.json", json.dumps(doc, indent=1) + "\n")
     plot_oracle(metrics, out / "oracle.png")
     return metrics

@@ -6,26 +6,13 @@ complete, so an interrupted report never leaves a half-written file.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
+
+from ivfc_tools import fsutil
 
 from ivfc_tools.train.metrics import METRIC_KEYS
 
 PASS_TITLES = {"scale_agnostic": "Scale-agnostic", "absolute": "Absolute (metric scale)"}
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` then rename the temp file onto ``path``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _fmt(v) -> str:
@@ -92,7 +79,8 @@ def plot_curves(metrics: dict, path, title: str = "ivfc evaluation") -> None:
         row[0].legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    _atomic_write(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    with fsutil.atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
 
 
@@ -111,14 +99,7 @@ def write_report(metrics: dict, out_dir, title: str = "ivfc evaluation", rows: d
         doc["rows"] = {n: {p: (m.get(p) or {}).get("mean") for p in ("scale_agnostic", "absolute")}
                        for n, m in rows.items()}
     paths = {"json": out / "metrics.json", "md": out / "metrics.md", "png": out / "curves.png"}
-
-    def dump_json(tmp):
-        with open(tmp, "w") as f:
-            json.dump(doc, f, indent=1, allow_nan=False)
-            f.write("\n")
-
-    _atomic_write(paths["json"], dump_json)
-    text = markdown(metrics, title, name, rows)
-    _atomic_write(paths["md"], lambda tmp: Path(tmp).write_text(text + "\n"))
+    fsutil.write_text(paths["json"], json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    fsutil.write_text(paths["md"], markdown(metrics, title, name, rows) + "\n")
     plot_curves(metrics, paths["png"], title)
     return paths

@@ -14,13 +14,12 @@ Pickles execute code when loaded: load only results you trust.
 """
 from __future__ import annotations
 
-import os
 import pickle
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .. import fsutil
 from ..errors import IvfcError
 
 GT_FIELDS: dict[str, tuple] = {
@@ -124,12 +123,4 @@ def write_result(path, result: dict) -> None:
     path = Path(path)
     clean = validate_result(result, path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            pickle.dump(clean, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    fsutil.write_pickle(path, clean, protocol=pickle.HIGHEST_PROTOCOL)

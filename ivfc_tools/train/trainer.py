@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import random
 import time
 from dataclasses import asdict, dataclass, field
@@ -24,6 +23,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from .. import fsutil
 from ..errors import IvfcError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
 from .losses import compute_losses
@@ -200,9 +200,8 @@ def _set_rng_state(st: dict) -> None:
 
 
 def save_atomic(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with fsutil.atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _trim_log(path: Path, last_iter: int) -> None:
@@ -210,9 +209,7 @@ def _trim_log(path: Path, last_iter: int) -> None:
     if not path.exists():
         return
     keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["iter"] <= last_iter]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(ln + "\n" for ln in keep))
-    os.replace(tmp, path)
+    fsutil.write_text(path, "".join(ln + "\n" for ln in keep))
 
 
 def load_checkpoint(path) -> dict:
@@ -286,9 +283,7 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
         _trim_log(run / LOG, it)
     else:
         (run / LOG).unlink(missing_ok=True)
-        tmp = run / (CONFIG + ".tmp")
-        tmp.write_text(json.dumps(config, indent=1) + "\n")
-        os.replace(tmp, run / CONFIG)
+        fsutil.write_text(run / CONFIG, json.dumps(config, indent=1) + "\n")
 
     def checkpoint():
         save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
