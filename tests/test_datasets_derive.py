@@ -170,3 +170,17 @@ def test_derivation_robust_to_depth_noise_and_outliers(tmp_path):
     med = np.median(errs, axis=0)
     print(f"\nnoisy depth, {len(errs)} instances: median rotation {med[0]:.3f} deg, translation {med[1]:.3f} mm")
     assert len(errs) == 12 and med[0] < 1.0 and med[1] < 3.0 and errs[:, 0].max() < 3.0
+
+
+def test_cache_labels_same_files_whatever_the_worker_count(unlabelled, tmp_path):
+    from ivfc_tools.datasets.nocs import cache_labels
+
+    got = []
+    for workers in (1, 2):
+        ds = open_dataset("camera25", unlabelled, "train", cache_dir=tmp_path / f"w{workers}", derive=True)
+        counts = cache_labels(ds, progress=False, workers=workers)
+        files = {p.relative_to(ds.cache_dir).as_posix(): p.read_bytes()
+                 for p in sorted(ds.cache_dir.rglob("*_label.pkl"))}
+        got.append((counts, [(str(s.path), s.reason, s.kind) for s in ds.skipped], files))
+    assert got[0][0]["written"] == 3 and len(got[0][2]) == 3
+    assert got[0] == got[1]

@@ -321,10 +321,9 @@ def cache_labels(ds: NocsDataset, *, progress: bool = True, workers: int = 1) ->
 
     Frames with an SPD ``_label.pkl`` in the dataset, or an existing cache file, are not redone (each cache
     file is written atomically, so an interrupted run resumes cleanly). Broken frames are recorded in
-    ``ds.skipped`` and counted as 'failed'. ``workers`` > 1 uses a process pool. Returns counts by outcome.
+    ``ds.skipped`` and counted as 'failed'. ``workers`` > 1 labels chunks of frames in that many spawned
+    processes (the same files, counts and skips, in frame order). Returns counts by outcome.
     """
-    from functools import partial
-
     from tqdm import tqdm
 
     if ds.cache_dir is None:
@@ -333,21 +332,38 @@ def cache_labels(ds: NocsDataset, *, progress: bool = True, workers: int = 1) ->
     counts = dict.fromkeys(("written", "resumed", "has_label_pkl", "unlabelled", "failed"), 0)
     names = ds.list_frames()
     bar = tqdm(total=len(names), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress)
-    work = partial(_cache_one, ds)
-    if workers > 1:
-        import multiprocessing as mp
+    if workers > 1 and len(names) > 1:
+        from ..procpool import OrderedWorkers
 
-        with mp.get_context("spawn").Pool(workers) as pool:
-            results = pool.imap(work, names, chunksize=8)
+        chunks = [names[i:i + _CACHE_CHUNK] for i in range(0, len(names), _CACHE_CHUNK)]
+        pool = OrderedWorkers(min(workers, len(chunks)), "spawn", _init_cacher, (ds,), _cache_chunk)
+        try:
+            results = (r for chunk in pool.imap(chunks) for r in chunk)
             for outcome, skips in results:
                 counts[outcome] += 1
                 ds.skipped.extend(skips)
                 bar.update()
+        finally:
+            pool.close()
     else:
         for name in names:
-            outcome, skips = work(name)
+            outcome, skips = _cache_one(ds, name)
             counts[outcome] += 1
             ds.skipped.extend(skips)
             bar.update()
     bar.close()
     return counts
+
+
+_CACHE_CHUNK = 8
+"""Frames per task of a parallel :func:`cache_labels`."""
+_CACHER: NocsDataset | None = None
+
+
+def _init_cacher(ds: NocsDataset) -> None:
+    global _CACHER
+    _CACHER = ds
+
+
+def _cache_chunk(names: list[str]) -> list[tuple[str, list]]:
+    return [_cache_one(_CACHER, n) for n in names]

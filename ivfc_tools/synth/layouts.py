@@ -402,11 +402,14 @@ def generate(root: Path, scale: str, seed: int, layouts, progress=None, workers:
         finally:
             w.close()
     else:
-        import multiprocessing as mp
+        from ..procpool import OrderedWorkers
 
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(str(root), seed, scale, tuple(layouts))) as pool:
-            for n in pool.imap_unordered(_worker_run, units):
+        pool = OrderedWorkers(min(workers, len(units)), "spawn", _worker_init,
+                              (str(root), seed, scale, tuple(layouts)), _worker_run, depth=1)
+        try:
+            for n in pool.imap(units):
                 if progress is not None:
                     progress.update(n)
+        finally:
+            pool.close()
     return {"frames": n_frames(sc, layouts), "models": sum(len(v) for v in pools.values())}
