@@ -38,6 +38,12 @@ DISTRACTOR_SYNSETS: tuple[str, ...] = ("00000000", "02954340", "02992529", "0321
 SYMMETRIC: frozenset[str] = frozenset({"bottle", "bowl", "can"})
 """Categories symmetric about the NOCS y axis (a mug without a visible handle is scored as symmetric too)."""
 
+
+def is_symmetric(category: str, handle_visible=True) -> bool:
+    """Symmetric about the NOCS y axis for the losses and the metrics: a :data:`SYMMETRIC` category, or a mug
+    whose handle is not visible (``handle_visibility`` 0, as NOCS ``utils.py`` compute_3d_iou_new scores it)."""
+    return category in SYMMETRIC or (category == "mug" and not bool(handle_visible))
+
 WILD6D_CATEGORIES: tuple[str, ...] = ("bottle", "bowl", "camera", "laptop", "mug")
 """Wild6D has no can."""
 

@@ -1,4 +1,4 @@
-"""Robust loading of object models into the NOCS frame, and NOCS point sampling.
+"""Robust loading of object models into the NOCS frame, NOCS point sampling, and the one OBJ writer.
 
 Shared by ``prior`` (build-prior), ``datasets`` and ``render``. Every loader returns one
 :class:`trimesh.Trimesh` with float64 vertices, no degenerate or duplicate faces and only finite
@@ -6,10 +6,10 @@ coordinates; a mesh that cannot be used raises :class:`MeshError` (one line: ``p
 
 Model kinds (``kind`` argument of :func:`load_nocs_mesh`):
 
-* ``camera``   NOCS CAMERA ``obj_models/{train,val}/<synset>/<id>/model.obj``: NOCS-normalized but stored
-  z-flipped; loaded with z -> -z and face winding reversed (normals stay outward).
-* ``real``     NOCS Real ``obj_models/real_*/<name>.obj``: metric, centred; vertices divided by the norm of the
-  3 metric extents in ``<name>.txt``.
+* ``camera``   a CAMERA25 model (``datasets.layout``): NOCS-normalized but stored z-flipped; loaded with
+  z -> -z and face winding reversed (normals stay outward).
+* ``real``     a REAL275 model: metric, centred; vertices divided by the norm of the 3 metric extents in the
+  ``<name>.txt`` beside it.
 * ``nocs``     already in the NOCS frame; kept as is.
 * ``shapenet`` / ``flat``  any mesh: normalized (tight-bbox centre -> 0, bbox diagonal -> 1).
 """
@@ -181,3 +181,11 @@ def nocs_points(mesh: trimesh.Trimesh, rng: np.random.Generator, n_dense: int = 
     mid = farthest_point_sampling(dense, n_mid, seed=int(rng.integers(2**31)))
     return farthest_point_sampling(mid, n_out, seed=int(rng.integers(2**31)))
 
+
+def write_obj(path, vertices, faces, *, header: str, fmt: str = ".9f") -> None:
+    """Wavefront OBJ: a ``# <header>`` line, ``v x y z`` per vertex (format spec ``fmt``), ``f a b c`` per
+    triangle (1-based); deterministic bytes."""
+    lines = [f"# {header}"]
+    lines += [f"v {x:{fmt}} {y:{fmt}} {z:{fmt}}" for x, y, z in vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    Path(path).write_text("\n".join(lines) + "\n")

@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
+from ..cliutil import Group
 
 
 def _common(f):
@@ -22,7 +23,7 @@ def _common(f):
     return f
 
 
-@click.group("datasets")
+@click.group("datasets", cls=Group)
 def datasets() -> None:
     """Dataset readers: validate layouts, derive and cache labels."""
 
@@ -37,13 +38,9 @@ def datasets() -> None:
 def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive, examples):
     """Validate a dataset and print per-split counts; exit 1 if any file is broken."""
     from .check import check_dataset, format_report
-    from .io import DatasetError
 
-    try:
-        reports = check_dataset(dataset, root, [split] if split else None, progress=True, cache_dir=cache_dir,
-                                derive=derive, mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame)
-    except DatasetError as e:
-        raise click.ClickException(str(e)) from None
+    reports = check_dataset(dataset, root, [split] if split else None, progress=True, cache_dir=cache_dir,
+                            derive=derive, mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame)
     click.echo(format_report(reports, examples))
     n = sum(len(r.errors) for r in reports)
     if n:
@@ -65,15 +62,12 @@ def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_di
 
     if dataset == "wild6d":
         raise click.ClickException("wild6d frames are annotated; there are no labels to derive")
-    try:
-        if cache_dir.resolve() == root.resolve() or root.resolve() in cache_dir.resolve().parents:
-            raise DatasetError(cache_dir, "--out must lie outside the dataset directory")
-        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
-                          labels_in_mug_frame=labels_in_mug_frame)
-        assert isinstance(ds, NocsDataset)
-        counts = cache_labels(ds, progress=True, workers=workers)
-    except DatasetError as e:
-        raise click.ClickException(str(e)) from None
+    if cache_dir.resolve() == root.resolve() or root.resolve() in cache_dir.resolve().parents:
+        raise DatasetError(cache_dir, "--out must lie outside the dataset directory")
+    ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
+                      labels_in_mug_frame=labels_in_mug_frame)
+    assert isinstance(ds, NocsDataset)
+    counts = cache_labels(ds, progress=True, workers=workers)
     click.echo(", ".join(f"{k} {v}" for k, v in counts.items()))
     for s in ds.skipped:
         click.echo(f"  {s.kind}: {s.path}: {s.reason}")

@@ -78,11 +78,17 @@ def _decode_png_spng(path: Path, data: bytes) -> np.ndarray | None:
     return a[..., 0] if a.ndim == 3 and a.shape[2] == 1 else a
 
 
-def open_image(path) -> Image.Image:
-    """Open and fully decode an image file (PIL); DatasetError naming the file if missing or unreadable."""
+def _existing(path) -> Path:
+    """``path`` as a Path; DatasetError 'missing file' unless it is a file."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing file")
+    return path
+
+
+def open_image(path) -> Image.Image:
+    """Open and fully decode an image file (PIL); DatasetError naming the file if missing or unreadable."""
+    path = _existing(path)
     try:
         im = Image.open(path)
         im.load()
@@ -158,9 +164,7 @@ def read_coord(path) -> np.ndarray:
 
 def read_pkl(path):
     """Unpickle a file (latin1 for Python-2 pickles of the NOCS/SPD releases)."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    path = _existing(path)
     try:
         with open(path, "rb") as f:
             return pickle.load(f, encoding="latin1")
@@ -176,9 +180,7 @@ def write_pkl(path, obj) -> None:
 
 
 def read_json(path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    path = _existing(path)
     try:
         return json.loads(path.read_text())
     except (ValueError, UnicodeDecodeError) as e:
@@ -187,9 +189,7 @@ def read_json(path) -> dict:
 
 def read_lines(path) -> list[str]:
     """Non-empty stripped lines of a text file."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    path = _existing(path)
     try:
         return [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
     except UnicodeDecodeError as e:
@@ -221,9 +221,7 @@ def read_meta(path) -> list[tuple[int, int, str, str | None]]:
 
 def read_extents_txt(path) -> np.ndarray:
     """REAL275 ``<name>.txt`` (3 metric extents) or CAMERA ``bbox.txt`` (2x3: max row, min row) -> (3,) extents."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    path = _existing(path)
     try:
         vals = np.loadtxt(path, dtype=np.float64).reshape(-1)
     except ValueError as e:

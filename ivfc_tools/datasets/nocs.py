@@ -332,25 +332,23 @@ def cache_labels(ds: NocsDataset, *, progress: bool = True, workers: int = 1) ->
     counts = dict.fromkeys(("written", "resumed", "has_label_pkl", "unlabelled", "failed"), 0)
     names = ds.list_frames()
     bar = tqdm(total=len(names), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress)
+    pool = None
     if workers > 1 and len(names) > 1:
         from ..procpool import OrderedWorkers
 
         chunks = [names[i:i + _CACHE_CHUNK] for i in range(0, len(names), _CACHE_CHUNK)]
         pool = OrderedWorkers(min(workers, len(chunks)), "spawn", _init_cacher, (ds,), _cache_chunk)
-        try:
-            results = (r for chunk in pool.imap(chunks) for r in chunk)
-            for outcome, skips in results:
-                counts[outcome] += 1
-                ds.skipped.extend(skips)
-                bar.update()
-        finally:
-            pool.close()
+        results = (r for chunk in pool.imap(chunks) for r in chunk)
     else:
-        for name in names:
-            outcome, skips = _cache_one(ds, name)
+        results = (_cache_one(ds, name) for name in names)
+    try:
+        for outcome, skips in results:
             counts[outcome] += 1
             ds.skipped.extend(skips)
             bar.update()
+    finally:
+        if pool is not None:
+            pool.close()
     bar.close()
     return counts
 

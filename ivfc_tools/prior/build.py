@@ -26,7 +26,7 @@ from tqdm import tqdm
 from ..errors import IvfcError
 from ..conventions import CATEGORIES
 from ..fsutil import atomic_path, file_sha256, package_versions, write_text
-from ..meshio import farthest_point_sampling
+from ..meshio import farthest_point_sampling, write_obj
 from . import chamfer, consensus, loading, report
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
@@ -92,10 +92,7 @@ def _write_ply(path, mesh: trimesh.Trimesh) -> None:
 
 
 def _write_obj(path, mesh: trimesh.Trimesh) -> None:
-    lines = ["# ivfc consensus mesh, NOCS frame"]
-    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in mesh.faces]
-    Path(path).write_text("\n".join(lines) + "\n")
+    write_obj(path, mesh.vertices, mesh.faces, header="ivfc consensus mesh, NOCS frame", fmt=".9g")
 
 
 def _swap_in(tmp: Path, final: Path) -> None:

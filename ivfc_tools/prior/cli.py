@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import click
 
+from ..cliutil import Command, comma_list_option
 from ..conventions import CATEGORIES
-from ..meshio import MeshError
 
 
-@click.command("build-prior")
+@click.command("build-prior", cls=Command)
 @click.option("--meshes", type=click.Path(file_okay=False, path_type=str), default=None,
               help="Folder of object models (required except for --method import-spd).")
 @click.option("--layout", type=click.Choice(["auto", "shapenet", "nocs-camera", "nocs-real", "flat"]),
@@ -15,7 +15,8 @@ from ..meshio import MeshError
               help="shapenet: <synset>/<id>/models/model_normalized.obj; nocs-camera: [obj_models/]train/<synset>/"
                    "<id>/model.obj (z-flipped); nocs-real: [obj_models/]real_train/<cat>_*.obj + .txt extents; "
                    "flat: <category>/*.obj|ply|...; auto: the first that finds files.")
-@click.option("--categories", default=",".join(CATEGORIES), show_default=True, help="Comma-separated categories.")
+@comma_list_option("--categories", choices=CATEGORIES, what="category", default=CATEGORIES, show_default=True,
+                   help="Comma-separated categories.")
 @click.option("--method", type=click.Choice(["spd-ae", "import-spd", "chamfer-mean"]), default="spd-ae",
               show_default=True, help="spd-ae: train SPD's point AE, prior = decoder(mean embedding); import-spd: "
               "SPD's mean_points_emb.npy; chamfer-mean: points minimizing the mean Chamfer distance (no network).")
@@ -46,14 +47,13 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
     OUT/manifest.json. Unusable meshes are skipped and listed in report.json.
     """
-    from .build import BuildError, build_priors
+    from .build import build_priors
 
-    cats = tuple(c.strip() for c in categories.split(",") if c.strip())
     try:
-        manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=cats,
+        manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=categories,
                                 spd_file=spd_file, n_points=n_points, poisson_depth=poisson_depth, recon=recon,
                                 epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width)
-    except (BuildError, MeshError, OSError) as e:
+    except OSError as e:
         raise click.ClickException(" ".join(str(e).split())) from None
     if not manifest["categories"]:
         raise click.ClickException(f"{meshes}: no category has a usable mesh")

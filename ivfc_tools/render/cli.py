@@ -7,19 +7,16 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
+from ..cliutil import Command, comma_list_option
 from .backends import BACKENDS
 
 
 def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1):
-    """(frames, reader skips) of a split, read by ``workers`` processes; ClickException with the reader's
-    one-line message on failure."""
-    from ..datasets import DatasetError, open_dataset
+    """(frames, reader skips) of a split, read by ``workers`` processes; DatasetError on failure."""
+    from ..datasets import open_dataset
 
-    try:
-        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
-        frames = list(ds.frames(progress=True, workers=workers))
-    except DatasetError as e:
-        raise click.ClickException(str(e)) from None
+    ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
+    frames = list(ds.frames(progress=True, workers=workers))
     return frames, list(ds.skipped)
 
 
@@ -43,7 +40,7 @@ def _with(opts):
     return deco
 
 
-@click.command("render")
+@click.command("render", cls=Command)
 @_with(_dataset_opts)
 @click.option("--out", type=click.Path(file_okay=False), required=True)
 @click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
@@ -62,7 +59,7 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
            ball_radius, half, shard_size, num_shards, shard_index, resume):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
     from .maps import MapParams
-    from .pipeline import RenderConfig, RenderError, prestart, run_render
+    from .pipeline import RenderConfig, prestart, run_render
 
     if shard_index >= num_shards:
         raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
@@ -73,10 +70,7 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
                        backend=backend, workers=workers,
                        params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
                        num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips)
-    try:
-        res = run_render(frames, cfg)
-    except RenderError as e:
-        raise click.ClickException(str(e)) from None
+    res = run_render(frames, cfg)
     for sk in res.skipped:
         click.echo(f"skipped {sk['key']}: {sk['reason']}", err=True)
     if res.shards_rendered and res.samples == 0:
@@ -86,7 +80,7 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
                f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}")
 
 
-@click.command("inspect")
+@click.command("inspect", cls=Command)
 @click.argument("path", type=click.Path(exists=True))
 @click.option("--json", "as_json", is_flag=True, help="machine-readable output")
 def inspect(path, as_json):
@@ -100,50 +94,44 @@ def inspect(path, as_json):
     click.echo(json.dumps(rep, indent=1, default=str) if as_json else format_report(rep))
 
 
-@click.command("preview")
+@click.command("preview", cls=Command)
 @click.argument("path", type=click.Path(exists=True))
 @click.option("--out", type=click.Path(dir_okay=False), required=True)
 @click.option("--n", type=click.IntRange(1), default=16, show_default=True)
 def preview(path, out, n):
     """Contact sheet, one row per sample: RGB | NOCS | IVFC | Ball | masks."""
-    from ..shards.exr import ExrError
     from .preview import contact_sheet
-    from ..shards.tars import ShardError
 
     try:
         rows = contact_sheet(path, out, n)
-    except (ValueError, ExrError, ShardError) as e:
+    except ValueError as e:  # ExrError / ShardError: the command's one-line IvfcError handling
         raise click.ClickException(str(e)) from None
     click.echo(f"{rows} samples -> {out}")
 
 
-@click.command("export")
+@click.command("export", cls=Command)
 @click.option("--format", "fmt", type=click.Choice(["givepose"]), default="givepose", show_default=True)
 @_with(_dataset_opts)
 @click.option("--out", type=click.Path(file_okay=False), required=True)
-@click.option("--maps", default="ivfc", show_default=True, help="comma list of ivfc,nocs,ball")
+@comma_list_option("--maps", choices=cv.COORD_MAPS, what="map", default="ivfc", show_default=True,
+                   help="comma list of maps")
 @click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
               help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
 @click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
 def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, backend, ball_radius):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
-    from .export import MAP_DIRS, export_givepose
+    from .export import export_givepose
     from .maps import MapParams
-    from .pipeline import RenderError, Worker, load_consensus
+    from .pipeline import Worker, load_consensus
 
-    wanted = [m.strip() for m in maps.split(",") if m.strip()]
-    bad = [m for m in wanted if m not in MAP_DIRS]
-    if bad or not wanted:
-        raise click.BadParameter(f"unknown map(s) {', '.join(bad) or '(none)'}; use ivfc,nocs,ball",
-                                 param_hint="--maps")
     frames, _ = _open_frames(dataset, root, split, cache_dir, mug_meta)
     try:
         for c in sorted({i.category for f in frames for i in f.instances}):
             load_consensus(Path(priors), c)
         w = Worker(backend, MapParams(map_size=16), Path(priors))
-        written, skipped = export_givepose(frames, root, w, out, wanted, ball_radius)
+        written, skipped = export_givepose(frames, root, w, out, maps, ball_radius)
         w.close()
-    except (RenderError, OSError) as e:
+    except OSError as e:
         raise click.ClickException(str(e)) from None
     for key, reason in skipped:
         click.echo(f"skipped {key}: {reason}", err=True)

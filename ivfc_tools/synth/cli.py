@@ -9,16 +9,8 @@ from pathlib import Path
 
 import click
 
+from ..cliutil import Command, comma_list_option
 from .layouts import LAYOUTS, SCALES
-
-
-def _parse_layouts(value: str) -> tuple[str, ...]:
-    names = tuple(x.strip() for x in value.split(",") if x.strip())
-    bad = [x for x in names if x not in LAYOUTS]
-    if bad or not names:
-        raise click.ClickException(f"--layouts: unknown layout {bad[0] if bad else value!r}; expected a comma "
-                                   f"list of {', '.join(LAYOUTS)}")
-    return tuple(x for x in LAYOUTS if x in names)
 
 
 def _check_out(out: Path, overwrite: bool) -> None:
@@ -33,22 +25,21 @@ def _check_out(out: Path, overwrite: bool) -> None:
         raise click.ClickException(f"{out}: not writable")
 
 
-@click.command("synth")
+@click.command("synth", cls=Command)
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
               help="Output root (created; must be empty unless --overwrite).")
 @click.option("--scale", default="small", show_default=True,
               help="tiny: a few frames per split (tests); small: demo; full: REAL275-sized.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed; the same seed gives identical files.")
-@click.option("--layouts", "layouts", default=",".join(LAYOUTS), show_default=True,
-              help="Comma list of layouts to write.")
+@comma_list_option("--layouts", "layouts", choices=LAYOUTS, what="layout", default=LAYOUTS, canonical=True,
+                   show_default=True, help="Comma list of layouts to write.")
 @click.option("--overwrite", is_flag=True, help="Replace a non-empty --out.")
 @click.option("--workers", type=int, default=0, show_default=True,
               help="Render processes (0 = auto: 1 for tiny, else up to 2); the files do not depend on it.")
-def synth(out: Path, scale: str, seed: int, layouts: str, overwrite: bool, workers: int) -> None:
+def synth(out: Path, scale: str, seed: int, layouts: tuple[str, ...], overwrite: bool, workers: int) -> None:
     """Synthetic NOCS-category meshes and RGB-D frames in the exact REAL275/CAMERA25/Wild6D layouts."""
     if scale not in SCALES:
         raise click.ClickException(f"--scale: unknown scale {scale!r}; expected one of {', '.join(SCALES)}")
-    layouts = _parse_layouts(layouts)
     if workers < 0:
         raise click.ClickException(f"--workers: must be >= 0, got {workers}")
     if workers == 0:

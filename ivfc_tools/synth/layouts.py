@@ -39,6 +39,7 @@ from PIL import Image
 from .. import conventions as cv
 from ..datasets import layout as lay
 from ..datasets.layout import CAMERA25, REAL275
+from ..meshio import write_obj
 from . import appearance, scene
 
 LAYOUTS = ("real275", "camera25", "wild6d")
@@ -81,15 +82,10 @@ def write_pkl(path: Path, obj) -> None:
 
 
 def _fmt(x: float) -> str:
-    return f"{x:.9f}"
+    return f"{x:.9f}"  # the default format of meshio.write_obj
 
 
-def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Wavefront OBJ (v / f, 1-based) with 9 decimals."""
-    lines = ["# ivfc synth"]
-    lines += [f"v {_fmt(a)} {_fmt(b)} {_fmt(c)}" for a, b, c in vertices]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
-    path.write_text("\n".join(lines) + "\n")
+_OBJ_HEADER = "ivfc synth"
 
 
 def write_camera_model(root: Path, split: str, model: scene.Model) -> None:
@@ -98,7 +94,7 @@ def write_camera_model(root: Path, split: str, model: scene.Model) -> None:
     obj, bbox = CAMERA25.model_files(root, split, cv.SYNSETS[model.category], model.name)
     obj.parent.mkdir(parents=True, exist_ok=True)
     v = np.asarray(model.mesh.vertices) * np.array([1.0, 1.0, -1.0])
-    write_obj(obj, v, np.asarray(model.mesh.faces)[:, ::-1])
+    write_obj(obj, v, np.asarray(model.mesh.faces)[:, ::-1], header=_OBJ_HEADER)
     bb = np.stack([v.max(0), v.min(0)])
     bbox.write_text("\n".join(" ".join(_fmt(x) for x in row) for row in bb) + "\n")
 
@@ -109,7 +105,7 @@ def write_real_model(root: Path, split: str, model: scene.Model) -> None:
     obj, txt = REAL275.model_files(root, split, None, model.name)
     obj.parent.mkdir(parents=True, exist_ok=True)
     v = np.asarray(model.mesh.vertices) * model.diagonal
-    write_obj(obj, v, np.asarray(model.mesh.faces))
+    write_obj(obj, v, np.asarray(model.mesh.faces), header=_OBJ_HEADER)
     ext = v.max(0) - v.min(0)
     txt.write_text(" ".join(_fmt(x) for x in ext) + "\n")
 

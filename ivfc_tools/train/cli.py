@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from .. import conventions as cv
+from ..cliutil import Command, Group, comma_list_option
 from .model import ORACLES, VARIANTS
 from .trainer import PRESETS
 
@@ -32,7 +34,7 @@ def _train_options(f):
     return f
 
 
-@click.command("train")
+@click.command("train", cls=Command)
 @click.option("--shards", required=True, help="Training shards: a directory, glob, file or comma-separated list.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run directory.")
 @click.option("--variant", type=click.Choice(VARIANTS), default="givepose", show_default=True,
@@ -53,7 +55,7 @@ def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, w
     click.echo(f"run: {run} (checkpoint.pt, log.jsonl, config.json)")
 
 
-@click.command("eval")
+@click.command("eval", cls=Command)
 @click.option("--checkpoint", type=click.Path(exists=True), default=None, help="Run directory or checkpoint.pt.")
 @click.option("--shards", default=None, help="Test shards (with --checkpoint).")
 @click.option("--results", "results_dir", type=click.Path(exists=True, file_okay=False), default=None,
@@ -89,7 +91,7 @@ def eval_(checkpoint, shards, results_dir, out, untrained, with_untrained, batch
     click.echo(f"report: {out}/metrics.md, metrics.json, curves.png")
 
 
-@click.group("experiment")
+@click.group("experiment", cls=Group)
 def experiment():
     """Experiments from the paper."""
 
@@ -98,17 +100,14 @@ def experiment():
 @click.option("--shards", required=True, help="Training shards.")
 @click.option("--test", required=True, help="Test shards.")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
-@click.option("--maps", default="nocs,ivfc,ball", show_default=True, help="Comma-separated GT maps to compare.")
+@comma_list_option("--maps", choices=cv.COORD_MAPS, what="map", default=cv.COORD_MAPS, show_default=True,
+                   help="Comma-separated GT maps to compare.")
 @_train_options
 def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, workers, seed, pretrained, resume, quiet):
     """Fig. 4: pose head alone on GT NOCS vs IVFC vs Ball maps, same budget; table and plot in --out."""
     from .experiment import run_oracle
-    names = tuple(m.strip() for m in maps.split(",") if m.strip())
-    bad = [m for m in names if m not in ("nocs", "ivfc", "ball")]
-    if bad or not names:
-        raise click.BadParameter(f"unknown map(s) {bad}; use nocs, ivfc, ball", param_hint="--maps")
     try:
-        run_oracle(shards, test, out, maps=names, progress=not quiet, preset=preset, epochs=epochs, iters=iters,
+        run_oracle(shards, test, out, maps=maps, progress=not quiet, preset=preset, epochs=epochs, iters=iters,
                    batch_size=batch_size, lr=lr, workers=workers, seed=seed, resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None

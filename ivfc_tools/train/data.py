@@ -293,8 +293,7 @@ def color_augment(rgb: torch.Tensor, rng: np.random.Generator, p: float = COLOR_
 
 def is_symmetric(meta: dict) -> bool:
     """y-symmetric for the loss and metrics: bottle/bowl/can, and a mug whose handle is not visible."""
-    cat = meta["category"]
-    return cat in cv.SYMMETRIC or (cat == "mug" and not bool(meta.get("handle_visible", True)))
+    return cv.is_symmetric(meta["category"], meta.get("handle_visible", True))
 
 
 def model_points(maps: dict, meta: dict, rng: np.random.Generator, n: int = N_POINTS) -> np.ndarray:

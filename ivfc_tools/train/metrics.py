@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ivfc_tools.conventions import CATEGORIES, SYMMETRIC
+from ivfc_tools.conventions import CATEGORIES, is_symmetric
 
 N_SYM_ROTATIONS = 20
 IOU_THRESHOLDS = np.round(np.linspace(0.0, 1.0, 101), 2)
@@ -203,10 +203,6 @@ def voc_ap(matched: np.ndarray, scores: np.ndarray, n_gt: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------- evaluation
-def _is_symmetric(category: str, handle_visible) -> bool:
-    return category in SYMMETRIC or (category == "mug" and int(handle_visible) == 0)
-
-
 class _ClassAccumulator:
     """Matches of one class in one pass, concatenated over images."""
 
@@ -249,7 +245,7 @@ def _evaluate_pass(results: list[dict], pass_name: str, nocs_axis_bug: bool) -> 
             a.n_pred += len(p)
             if len(g) == 0 and len(p) == 0:
                 continue
-            sym = [_is_symmetric(cat, hv[j] if cat == "mug" else 1) for j in g]
+            sym = [is_symmetric(cat, hv[j] if cat == "mug" else 1) for j in g]
             overlaps = iou_matrix(pred_RTs[p], gt_RTs[g], pred_sc[p], gt_sc[g], sym, nocs_axis_bug)
             pm, gm = match_iou(overlaps, IOU_THRESHOLDS)
             a.iou_tp.append(pm > -1)
