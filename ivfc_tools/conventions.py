@@ -63,11 +63,6 @@ NOCS_IMAGE_SIZE = (640, 480)
 """(width, height) of REAL275 / CAMERA25 frames."""
 WILD6D_IMAGE_SIZE = (480, 640)
 """(width, height) of Wild6D frames (portrait)."""
-WILD6D_FX_REF = 590.0
-"""GIVEPose/LaPose rescale predicted depth by fx / 590 on Wild6D."""
-
-INTRINSICS: dict[str, np.ndarray] = {"real275": REAL275_K, "camera25": CAMERA25_K}
-
 CAMERA_DEPTH_BACKGROUND = 32001
 """CAMERA25 depth value that SPD maps to 0 (no depth)."""
 MASK_BACKGROUND = 255
@@ -166,12 +161,6 @@ def decode_mask(arr: np.ndarray) -> np.ndarray:
     """
     arr = np.asarray(arr)
     return (arr[..., 0] if arr.ndim == 3 else arr).astype(np.int32)
-
-
-def bbox_yxyx_to_xyxy(b) -> tuple[int, int, int, int]:
-    """[y1, x1, y2, x2] (NOCS/SPD files) -> (x1, y1, x2, y2)."""
-    y1, x1, y2, x2 = (int(v) for v in b)
-    return x1, y1, x2, y2
 
 
 def bbox_xyxy_to_yxyx(b) -> list[int]:

@@ -185,11 +185,6 @@ class Dataset(ABC):
     def _skip(self, path, reason: str, kind: str = "error") -> None:
         self.skipped.append(Skip(path, reason, kind))
 
-    def frame(self, name: str) -> Frame | None:
-        """Load one frame; None (with the reason in ``skipped``) when the whole frame is dropped by a filter or
-        has no labels; raises ``io.DatasetError`` for a broken frame."""
-        return self._load(name)
-
     def frames(self, progress: bool = False, verify_color: bool = False, workers: int = 1,
                method: str = "fork") -> "Iterator[Frame]":
         """Yield every usable frame in order; a broken frame is skipped and recorded in ``skipped`` (reset per

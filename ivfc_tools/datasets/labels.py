@@ -9,7 +9,7 @@ ivfc adds (ignored by SPD readers): ``mug_meta_applied`` (bool: mug poses are in
 
 Mug transform (SPD ``mug_meta.pkl[name] = [shift (3,), scale]``): the re-centred model is
 p' = scale * (p + shift), so X = s R p + t = (s / scale) R p' + (t - s R shift): poses become
-t' = t - s R shift, s' = s / scale (R unchanged); :func:`apply_mug_meta` / :func:`undo_mug_meta`.
+t' = t - s R shift, s' = s / scale (R unchanged); :func:`apply_mug_meta`.
 """
 from __future__ import annotations
 
@@ -157,11 +157,4 @@ def apply_mug_meta(s, R, t, shift, scale) -> tuple[float, np.ndarray, np.ndarray
     """Pose of the original model -> pose of the mug_meta model p' = scale (p + shift): (s/scale, R, t - s R shift)."""
     R = np.asarray(R, dtype=np.float64)
     return float(s) / scale, R, np.asarray(t, dtype=np.float64) - float(s) * R @ np.asarray(shift)
-
-
-def undo_mug_meta(s, R, t, shift, scale) -> tuple[float, np.ndarray, np.ndarray]:
-    """Inverse of :func:`apply_mug_meta`."""
-    R = np.asarray(R, dtype=np.float64)
-    s0 = float(s) * scale
-    return s0, R, np.asarray(t, dtype=np.float64) + s0 * R @ np.asarray(shift)
 

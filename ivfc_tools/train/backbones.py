@@ -19,7 +19,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["ResNet", "ConvNeXt", "build_backbone", "BACKBONES", "load_pretrained", "map_state_dict"]
+__all__ = ["ResNet", "ConvNeXt", "build_backbone", "BACKBONES", "load_pretrained"]
 
 
 # ----------------------------------------------------------------------------------------------------- ResNet
@@ -195,15 +195,6 @@ def _map(sd: dict, target_keys):
         elif not _HEAD.match(k):
             unused.append(k0)
     return out, unused
-
-
-def map_state_dict(sd: dict, target_keys) -> dict:
-    """Rename a timm / torchvision / official-ConvNeXt state dict to this module's (timm) names.
-
-    Strips 'module.'/'backbone.' prefixes, drops classifier heads and unknown keys, squeezes torchvision's
-    (C, 1, 1) layer_scale to (C,). Keys already in timm form pass through.
-    """
-    return _map(sd, target_keys)[0]
 
 
 def load_pretrained(model: nn.Module, path: str | Path) -> dict:

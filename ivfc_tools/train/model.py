@@ -27,7 +27,7 @@ from . import geometry as G
 from .backbones import build_backbone
 from .dcn import DCNv3
 
-__all__ = ["ModelConfig", "PRESETS", "GIVEPose", "VARIANTS", "ORACLES", "count_parameters"]
+__all__ = ["ModelConfig", "PRESETS", "GIVEPose", "VARIANTS", "ORACLES"]
 
 VARIANTS = ("givepose", "no-nocs", "no-ivfc", "concat", "cae", "vit-ae", "ball")
 ORACLES = (None, "nocs", "ivfc", "ball")
@@ -98,10 +98,6 @@ PRESETS = {
                       fuse_channels=32, vit_dim=32, vit_depth=2, pose_channels=32, pose_fc=(128, 64),
                       size_hidden=32),
 }
-
-
-def count_parameters(m: nn.Module) -> int:
-    return sum(p.numel() for p in m.parameters())
 
 
 def _gn(c: int) -> nn.GroupNorm:
