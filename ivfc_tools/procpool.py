@@ -1,8 +1,8 @@
 """An ordered parallel map over worker processes, each talking to the main process over its own pipe.
 
-``multiprocessing.Pool`` costs the main process ~1.5 ms of CPU per 240 kB result (its handler threads and
-queues); a plain duplex pipe per worker costs ~0.1 ms, which matters when the main process shares the
-machine's two cores with the workers. Tasks go out in order, at most ``depth`` outstanding per worker (the
+``multiprocessing.Pool`` passes every result through handler threads and queues in the main process; a plain
+duplex pipe per worker costs the main process far less CPU per result, which matters when it shares the
+machine's cores with the workers. Tasks go out in order, at most ``depth`` outstanding per worker (the
 next to whichever worker answers first); results come back in task order.
 """
 from __future__ import annotations

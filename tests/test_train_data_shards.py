@@ -1,5 +1,5 @@
 """Small, exact ivfc shards for the train tests: analytic ray casting of boxes (NOCS maps), ellipsoids (a stand-in
-consensus shape, IVFC maps) and the NOCS-space ball, in the shard format of ``ivfc render`` (issue 5)."""
+consensus shape, IVFC maps) and the NOCS-space ball, in the shard format of ``ivfc render``."""
 from __future__ import annotations
 
 import io

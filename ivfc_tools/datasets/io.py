@@ -57,8 +57,8 @@ def _decode_png_spng(path: Path, data: bytes) -> np.ndarray | None:
     """An 8-bit grey/RGB/RGBA or a 16-bit grey PNG -> (h, w[, c]) uint8/uint16 by libspng (pyspng), else None
     (other PNGs go to Pillow).
 
-    libspng decodes the frames 1.5x (colour) to 6x (masks) faster than Pillow, 16-bit depth 1.25x. Truncated
-    or corrupt data (bad CRC, short stream) raises DatasetError, as Pillow's path does.
+    libspng decodes these faster than Pillow (masks most of all). Truncated or corrupt data (bad CRC, short
+    stream) raises DatasetError, as Pillow's path does.
     """
     if len(data) < 29 or data[:8] != _PNG_MAGIC or data[12:16] != b"IHDR":
         return None

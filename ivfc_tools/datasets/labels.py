@@ -1,6 +1,6 @@
 """Per-frame labels: SPD ``_label.pkl`` read/write, NOCS gts matching, the mug_meta transform.
 
-A label is a plain dict in the SPD ``_label.pkl`` format (REFERENCE §2):
+A label is a plain dict in the SPD ``_label.pkl`` format (as SPD ``preprocess/pose_data.py`` writes it):
 ``class_ids`` (N,) 1..6, ``instance_ids`` (N,), ``model_list`` [N], ``bboxes`` (N, 4) [y1, x1, y2, x2] (x2, y2
 exclusive), ``scales`` (N,) s, ``rotations`` (N, 3, 3), ``translations`` (N, 3) m, and optionally ``size`` (N, 3)
 unit-norm extents, ``poses`` (N, 4, 4) sRT, ``handle_visibility`` (N,).

@@ -76,7 +76,7 @@ def crop_bilinear(rgb: np.ndarray, box: CropBox, size: int) -> np.ndarray:
 
     Samples at the crop pixel centres (pixel-centre convention on both grids; point sampling, no
     anti-aliasing, as GIVEPose's own crops); outside the image is black. OpenCV's warpAffine (1/32-pixel fixed
-    point, 5-10x faster than Pillow's resampling); :func:`crop_bilinear_reference` is the numpy definition
+    point, faster than Pillow's resampling); :func:`crop_bilinear_reference` is the numpy definition
     it is tested against (|diff| <= 1).
     """
     import cv2

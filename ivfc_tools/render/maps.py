@@ -36,7 +36,7 @@ class MapParams:
 class Sample:
     """A rendered instance. channels: name -> (map, map) array (conventions channel names; float32 maps and
     depth, bool masks);
-    rgb (rgb, rgb, 3) uint8; meta: the sample JSON (issue 5 fields + has_nocs)."""
+    rgb (rgb, rgb, 3) uint8; meta: the sample JSON (README "Shard format" fields + has_nocs)."""
 
     key: str
     channels: dict

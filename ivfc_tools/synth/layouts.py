@@ -128,7 +128,8 @@ def make_models(seed: int, sc: Scale, layouts) -> dict[str, list[scene.Model]]:
                     pools[split].append(m)
     if "camera25" in layouts:
         rng = np.random.default_rng([seed, 11])
-        for split, n in zip((CAMERA25.model_dirs[s] for s in CAMERA25.splits), (sc.cam_models_train, sc.cam_models_val)):
+        dirs = [CAMERA25.model_dirs[s] for s in CAMERA25.splits]
+        for split, n in zip(dirs, (sc.cam_models_train, sc.cam_models_val)):
             pools[split] = []
             for _ in range(n):
                 for cat in cv.CATEGORIES:
@@ -290,7 +291,8 @@ class Writer:
             f = rng.uniform(560.0, 620.0)
             K = np.array([[f, 0, w / 2 + rng.normal(0, 2)], [0, f, h / 2 + rng.normal(0, 2)], [0, 0, 1.0]])
             meta_path = lay.wild6d_metadata(base, cat, seq, obj)
-            lay.wild6d_frame_files(base, f"{cat}/{seq}/{obj}/0")["color"].parent.mkdir(parents=True, exist_ok=True)  # images/
+            images = lay.wild6d_frame_files(base, f"{cat}/{seq}/{obj}/0")["color"].parent
+            images.mkdir(parents=True, exist_ok=True)
             meta_path.write_text(json.dumps({"K": [float(x) for x in K.T.ravel()], "w": w, "h": h,
                                                        "fps": 30}))
             mirror = (ci + vi) % 2 == 1

@@ -1,4 +1,4 @@
-"""GIVEPose training losses (REFERENCE §4): L = rot + pm + trans + size + 0.1 NOCS + 0.1 IVFC.
+"""GIVEPose training losses (as ziqin-h/GIVEPose engine/train.py): L = rot + pm + trans + size + 0.1 NOCS + 0.1 IVFC.
 
 Batch keys used (float32 unless said): 'R' (B, 3, 3) egocentric GT; 'sym' (B,) bool; 't_over_s' (B, 3);
 'size' (B, 3); 'points' (B, P, 3) NOCS; 'nocs' / 'ivfc' / 'ball' (B, 3, M, M) NOCS units with 'mask_nocs' /

@@ -1,6 +1,7 @@
 """Category-level pose metrics exactly as the NOCS / SPD / LaPose / GIVEPose evaluators compute them.
 
-Semantics (REFERENCE §6; where the public evaluators differ, the choice is stated):
+Semantics (NOCS ``utils.py``, GIVEPose / LaPose ``evaluation/eval_utils_cass.py``; where the public evaluators
+differ, the choice is stated):
 
 * 3D box: the 8 corners ``±scales/2`` in the NOCS frame, mapped to the camera by the 4x4 ``[sR | t]``.
   3D IoU = IoU of the two *camera-frame axis-aligned* boxes around those corners (what the NOCS code computes).

@@ -1,4 +1,4 @@
-"""GIVEPose network (REFERENCE §4) and its ablation variants (paper Tab. 5) / oracle pose heads (Fig. 4).
+"""GIVEPose network (as ziqin-h/GIVEPose network/) and its ablation variants (paper Tab. 5) / oracle pose heads (Fig. 4).
 
   rgb crop --backbone--> F (C_out, S/32, S/32)
   F --NOCS decoder--> NOCS map (3, M, M)                   M = map_size (paper 64, cpu-small 24)
@@ -93,7 +93,7 @@ class ModelConfig:
 PRESETS = {
     "paper": dict(backbone="convnext-base", input_size=256),
     # the full architecture at reduced widths for 2 CPUs: 96 px input -> 3x3 features -> 24x24 maps (the paper's
-    # 8 -> 64 decoder ratio); ~0.15 s per training iteration at batch 16 on one idle CPU thread
+    # 8 -> 64 decoder ratio)
     "cpu-small": dict(backbone="resnet-tiny", input_size=96, map_size=24, head_channels=16, enc_channels=(16, 16, 32),
                       fuse_channels=32, vit_dim=32, vit_depth=2, pose_channels=32, pose_fc=(128, 64),
                       size_hidden=32),

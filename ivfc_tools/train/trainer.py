@@ -34,13 +34,13 @@ CONFIG = "config.json"
 LOG = "log.jsonl"
 
 PRESETS: dict[str, dict] = {
-    # the paper's setting (REFERENCE §4): 300 epochs of 16k images, batch 48, Ranger lr 1e-3 wd 0.01
+    # the paper's schedule (GIVEPose engine/train.py): 300 epochs of 16k images, batch 48, Ranger lr 1e-3
     "paper": dict(model="paper", batch_size=48, lr=1e-3, weight_decay=0.01, epochs=300, iters=None,
                   epoch_samples=16000, warmup=100, anneal_from=0.72, clip=5.0, workers=8, threads=None, cache=False,
                   dzi=(0.25, 0.25)),
-    # ~4 minutes on 2 CPU cores (tiny ResNet, 96 px input, 24 px maps): data in the main process + one torch thread
-    # (robust when other jobs load the machine), decoded samples cached in memory; a short run needs a large lr and
-    # a weak DZI (the paper's +-0.25 crop jitter teaches translation too slowly for ~12 epochs)
+    # for 2 CPU cores (tiny ResNet, 96 px input, 24 px maps; the README gives its time): data in the main process
+    # + one torch thread (robust when other jobs load the machine), decoded samples cached in memory; a short run
+    # needs a large lr and a weak DZI (the paper's +-0.25 crop jitter teaches translation too slowly for ~12 epochs)
     "cpu-small": dict(model="cpu-small", batch_size=16, lr=5e-3, weight_decay=0.01, epochs=None, iters=900,
                       epoch_samples=None, warmup=50, anneal_from=0.6, clip=5.0, workers=0, threads=1, cache=True,
                       dzi=(0.05, 0.05)),
