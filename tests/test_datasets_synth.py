@@ -5,8 +5,6 @@ mapped by s R p + t lands on the back-projected depth); with the label pkls remo
 the generator's labels (median rotation < 1 deg, translation < 3 mm, scale < 1%).
 """
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,12 +26,8 @@ def _find(out: Path, marker: str) -> Path:
 
 
 @pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    out = tmp_path_factory.mktemp("synth") / "out"
-    res = subprocess.run([sys.executable, "-m", "ivfc_tools.cli", "synth", "--out", str(out), "--scale", "tiny",
-                          "--seed", "0"], capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
-    return out
+def synth(synth_tiny):
+    return synth_tiny
 
 
 LAYOUTS = [("real275", "train", "Real"), ("real275", "test", "Real"), ("camera25", "train", "CAMERA"),

@@ -20,11 +20,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("synth") / "d"
-    res = CliRunner().invoke(synth, ["--out", str(out), "--scale", "tiny", "--seed", "3"])
-    assert res.exit_code == 0, res.output
-    return out
+def data(synth_tiny) -> Path:
+    """`ivfc synth --scale tiny --seed 3` (conftest.SYNTH_TINY_SEED)."""
+    return synth_tiny
 
 
 def _img(p) -> np.ndarray:
@@ -250,3 +248,18 @@ def test_deterministic_and_overwrite(data, tmp_path):
     ref = {k: (data / k).read_bytes() for k in got}
     assert any(k.endswith("_color.png") for k in got) and got == ref
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name or ".old-" in p.name]
+
+
+@pytest.mark.slow
+def test_same_bytes_with_two_workers(data, tmp_path):
+    """Two render processes write exactly the files of the one-process run."""
+    out = tmp_path / "w2"
+    res = CliRunner().invoke(synth, ["--out", str(out), "--scale", "tiny", "--seed", "3", "--workers", "2"])
+    assert res.exit_code == 0, res.output
+
+    def files(root):
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    got, ref = files(out), files(data)
+    assert len(got) > 100 and got.keys() == ref.keys()
+    assert [k for k in got if got[k] != ref[k]] == []

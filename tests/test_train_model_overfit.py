@@ -6,6 +6,7 @@ stops as soon as the mean loss of the last 5 steps is 10x below the first step's
 """
 import time
 
+import pytest
 import torch
 
 from ivfc_tools.train.geometry import rotation_error_deg
@@ -16,6 +17,7 @@ from test_train_model import make_batch
 torch.set_num_threads(1)
 
 
+@pytest.mark.slow
 def test_cpu_small_overfits_16_samples():
     torch.manual_seed(0)
     cfg = ModelConfig.preset("cpu-small")
