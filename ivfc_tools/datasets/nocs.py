@@ -24,8 +24,8 @@ from .. import conventions as cv
 from . import derive as dv
 from . import labels as lb
 from .base import Dataset, Frame, Instance, mask_stats, natural_key
-from .layout import CAMERA25, NOCS_COLOR_SUFFIX, REAL275, NocsLayout, cache_label_path, nocs_frame_files
 from .io import DatasetError, image_size, read_coord, read_depth, read_extents_txt, read_mask, read_meta
+from .layout import CAMERA25, NOCS_COLOR_SUFFIX, REAL275, NocsLayout, cache_label_path, nocs_frame_files
 
 MAX_BOX_W, MAX_BOX_H = 600, 440
 """SPD drops an image if any instance box is larger (pixels)."""
