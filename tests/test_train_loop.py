@@ -1,7 +1,6 @@
 """Training loop, exact resume, evaluation to NOCS results pkls, CLI; small oracle/pose heads to stay fast."""
 import dataclasses
 import json
-import pickle
 
 import numpy as np
 import pytest

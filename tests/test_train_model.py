@@ -1,7 +1,6 @@
 """GIVEPose model: output shapes for every variant / oracle, gradients, losses, pretrained-weight name mapping."""
 import math
 
-import numpy as np
 import pytest
 import torch
 

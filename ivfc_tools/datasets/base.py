@@ -5,12 +5,18 @@ All readers (REAL275, CAMERA25, Wild6D; synth data uses them too, being written 
 """
 from __future__ import annotations
 
+import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+
+
+def natural_key(name: str) -> list:
+    """Sort key ordering digit runs by value: ``scene_2`` before ``scene_10``."""
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
 
 
 @dataclass
@@ -178,11 +184,6 @@ class Dataset(ABC):
     # loading ---------------------------------------------------------------
     def _skip(self, path, reason: str, kind: str = "error") -> None:
         self.skipped.append(Skip(path, reason, kind))
-
-    def frame(self, name: str) -> Frame | None:
-        """Load one frame; None (with the reason in ``skipped``) when the whole frame is dropped by a filter or
-        has no labels; raises ``io.DatasetError`` for a broken frame."""
-        return self._load(name)
 
     def frames(self, progress: bool = False, verify_color: bool = False, workers: int = 1,
                method: str = "fork") -> "Iterator[Frame]":

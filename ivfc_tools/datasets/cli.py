@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
+from ..cliutil import Group
 
 
 def _common(f):
@@ -22,7 +23,7 @@ def _common(f):
     return f
 
 
-@click.group("datasets")
+@click.group("datasets", cls=Group)
 def datasets() -> None:
     """Dataset readers: validate layouts, derive and cache labels."""
 
@@ -37,13 +38,9 @@ def datasets() -> None:
 def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive, examples):
     """Validate a dataset and print per-split counts; exit 1 if any file is broken."""
     from .check import check_dataset, format_report
-    from .io import DatasetError
 
-    try:
-        reports = check_dataset(dataset, root, [split] if split else None, progress=True, cache_dir=cache_dir,
-                                derive=derive, mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame)
-    except DatasetError as e:
-        raise click.ClickException(str(e)) from None
+    reports = check_dataset(dataset, root, [split] if split else None, progress=True, cache_dir=cache_dir,
+                            derive=derive, mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame)
     click.echo(format_report(reports, examples))
     n = sum(len(r.errors) for r in reports)
     if n:
@@ -60,19 +57,15 @@ def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive
 def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir, workers):
     """Write gts-matched or derived labels in SPD _label.pkl format under --out; resumable."""
     from . import open_dataset, require_outside
-    from .io import DatasetError
     from .nocs import NocsDataset, cache_labels
 
     if dataset == "wild6d":
         raise click.ClickException("wild6d frames are annotated; there are no labels to derive")
-    try:
-        require_outside(cache_dir, root)
-        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
-                          labels_in_mug_frame=labels_in_mug_frame)
-        assert isinstance(ds, NocsDataset)
-        counts = cache_labels(ds, progress=True, workers=workers)
-    except DatasetError as e:
-        raise click.ClickException(str(e)) from None
+    require_outside(cache_dir, root)
+    ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
+                      labels_in_mug_frame=labels_in_mug_frame)
+    assert isinstance(ds, NocsDataset)
+    counts = cache_labels(ds, progress=True, workers=workers)
     click.echo(", ".join(f"{k} {v}" for k, v in counts.items()))
     for s in ds.skipped:
         click.echo(f"  {s.kind}: {s.path}: {s.reason}")

@@ -6,14 +6,12 @@ truncated or corrupt file, so callers can report it and skip the frame.
 from __future__ import annotations
 
 import json
-import os
-import pickle
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageFile
 
+from .. import fsutil
 from ..errors import IvfcError
 from ..safeload import UnsafePickleError, load_pickle
 from .. import conventions as cv
@@ -59,8 +57,8 @@ def _decode_png_spng(path: Path, data: bytes) -> np.ndarray | None:
     """An 8-bit grey/RGB/RGBA or a 16-bit grey PNG -> (h, w[, c]) uint8/uint16 by libspng (pyspng), else None
     (other PNGs go to Pillow).
 
-    libspng decodes the frames 1.5x (colour) to 6x (masks) faster than Pillow, 16-bit depth 1.25x. Truncated
-    or corrupt data (bad CRC, short stream) raises DatasetError, as Pillow's path does.
+    libspng decodes these faster than Pillow (masks most of all). Truncated or corrupt data (bad CRC, short
+    stream) raises DatasetError, as Pillow's path does.
     """
     if len(data) < 29 or data[:8] != _PNG_MAGIC or data[12:16] != b"IHDR":
         return None
@@ -80,11 +78,17 @@ def _decode_png_spng(path: Path, data: bytes) -> np.ndarray | None:
     return a[..., 0] if a.ndim == 3 and a.shape[2] == 1 else a
 
 
-def open_image(path) -> Image.Image:
-    """Open and fully decode an image file (PIL); DatasetError naming the file if missing or unreadable."""
+def _existing(path) -> Path:
+    """``path`` as a Path; DatasetError 'missing file' unless it is a file."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "missing file")
+    return path
+
+
+def open_image(path) -> Image.Image:
+    """Open and fully decode an image file (PIL); DatasetError naming the file if missing or unreadable."""
+    path = _existing(path)
     try:
         im = Image.open(path)
         im.load()
@@ -163,9 +167,7 @@ def read_pkl(path):
 
     Only builtin and numpy data is admitted (:mod:`ivfc_tools.safeload`): a pickle naming any other global
     raises :class:`~ivfc_tools.safeload.UnsafePickleError`, which is not a DatasetError (no reader skips it)."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    path = _existing(path)
     try:
         return load_pickle(path, encoding="latin1")
     except UnsafePickleError:
@@ -177,23 +179,14 @@ def read_pkl(path):
 
 
 def write_pkl(path, obj) -> None:
-    """Pickle ``obj`` to ``path`` atomically (temp file in the same folder, then rename)."""
+    """Pickle ``obj`` (protocol 4) to ``path`` atomically, creating its folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            pickle.dump(obj, f, protocol=4)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    fsutil.write_pickle(path, obj, protocol=4)
 
 
 def read_json(path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    path = _existing(path)
     try:
         return json.loads(path.read_text())
     except (ValueError, UnicodeDecodeError) as e:
@@ -202,9 +195,7 @@ def read_json(path) -> dict:
 
 def read_lines(path) -> list[str]:
     """Non-empty stripped lines of a text file."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    path = _existing(path)
     try:
         return [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
     except UnicodeDecodeError as e:
@@ -236,9 +227,7 @@ def read_meta(path) -> list[tuple[int, int, str, str | None]]:
 
 def read_extents_txt(path) -> np.ndarray:
     """REAL275 ``<name>.txt`` (3 metric extents) or CAMERA ``bbox.txt`` (2x3: max row, min row) -> (3,) extents."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    path = _existing(path)
     try:
         vals = np.loadtxt(path, dtype=np.float64).reshape(-1)
     except ValueError as e:

@@ -1,6 +1,6 @@
 """Per-frame labels: SPD ``_label.pkl`` read/write, NOCS gts matching, the mug_meta transform.
 
-A label is a plain dict in the SPD ``_label.pkl`` format (REFERENCE §2):
+A label is a plain dict in the SPD ``_label.pkl`` format (as SPD ``preprocess/pose_data.py`` writes it):
 ``class_ids`` (N,) 1..6, ``instance_ids`` (N,), ``model_list`` [N], ``bboxes`` (N, 4) [y1, x1, y2, x2] (x2, y2
 exclusive), ``scales`` (N,) s, ``rotations`` (N, 3, 3), ``translations`` (N, 3) m, and optionally ``size`` (N, 3)
 unit-norm extents, ``poses`` (N, 4, 4) sRT, ``handle_visibility`` (N,).
@@ -9,11 +9,9 @@ ivfc adds (ignored by SPD readers): ``mug_meta_applied`` (bool: mug poses are in
 
 Mug transform (SPD ``mug_meta.pkl[name] = [shift (3,), scale]``): the re-centred model is
 p' = scale * (p + shift), so X = s R p + t = (s / scale) R p' + (t - s R shift): poses become
-t' = t - s R shift, s' = s / scale (R unchanged); :func:`apply_mug_meta` / :func:`undo_mug_meta`.
+t' = t - s R shift, s' = s / scale (R unchanged); :func:`apply_mug_meta`.
 """
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 
@@ -160,14 +158,3 @@ def apply_mug_meta(s, R, t, shift, scale) -> tuple[float, np.ndarray, np.ndarray
     R = np.asarray(R, dtype=np.float64)
     return float(s) / scale, R, np.asarray(t, dtype=np.float64) - float(s) * R @ np.asarray(shift)
 
-
-def undo_mug_meta(s, R, t, shift, scale) -> tuple[float, np.ndarray, np.ndarray]:
-    """Inverse of :func:`apply_mug_meta`."""
-    R = np.asarray(R, dtype=np.float64)
-    s0 = float(s) * scale
-    return s0, R, np.asarray(t, dtype=np.float64) + s0 * R @ np.asarray(shift)
-
-
-def label_path_in_cache(cache_dir, rel_split_dir: str, frame: str) -> Path:
-    """Cache location of a frame's derived label, mirroring the dataset tree: cache/<Real/train>/<frame>_label.pkl."""
-    return Path(cache_dir) / rel_split_dir / f"{frame}_label.pkl"

@@ -25,7 +25,8 @@ from tqdm import tqdm
 
 from ..errors import IvfcError
 from ..conventions import CATEGORIES
-from ..meshio import farthest_point_sampling, file_sha256
+from ..fsutil import atomic_path, file_sha256, package_versions, write_text
+from ..meshio import farthest_point_sampling, write_obj
 from . import chamfer, consensus, loading, report
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
@@ -71,19 +72,6 @@ def import_spd_priors(spd: dict, categories, mug_frame: str = "nocs") -> dict[st
     return {c: recentre_to_nocs(spd[c]) if (c == "mug" and mug_frame == "nocs") else spd[c] for c in categories}
 
 
-def _versions() -> dict:
-    import importlib.metadata as md
-    import platform
-
-    out = {"python": platform.python_version()}
-    for name in ("numpy", "scipy", "trimesh", "open3d", "open3d-cpu", "pymeshlab", "torch", "ivfc"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            pass
-    return out
-
-
 def _write_ply(path, mesh: trimesh.Trimesh) -> None:
     """Binary PLY with float32 positions and uint8 RGB = NOCS + 0.5 (deterministic bytes)."""
     v = mesh.vertices.astype("<f4")
@@ -104,10 +92,7 @@ def _write_ply(path, mesh: trimesh.Trimesh) -> None:
 
 
 def _write_obj(path, mesh: trimesh.Trimesh) -> None:
-    lines = ["# ivfc consensus mesh, NOCS frame"]
-    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in mesh.faces]
-    Path(path).write_text("\n".join(lines) + "\n")
+    write_obj(path, mesh.vertices, mesh.faces, header="ivfc consensus mesh, NOCS frame", fmt=".9g")
 
 
 def _swap_in(tmp: Path, final: Path) -> None:
@@ -212,10 +197,9 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         bar.close()
         for c in cats:
             priors[c] = spd_ae.category_prior(model, clouds[c].dense, n_in=ae_n_in)
-        tmp = out / ".spd_ae.pt.tmp"
-        torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
-                    "categories": cats, "losses": losses}, tmp)
-        os.replace(tmp, out / "spd_ae.pt")
+        with atomic_path(out / "spd_ae.pt") as tmp:
+            torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
+                        "categories": cats, "losses": losses}, tmp)
         extra["final_loss"] = losses[-1] if losses else None
 
     reports = {}
@@ -227,7 +211,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         reports[c] = rep
     missing = [c for c in categories if c not in priors]
     for c in missing:  # a category with no usable mesh: report what was skipped, keep any older outputs
-        (out / f"{c}.skipped.json").write_text(json.dumps(
+        write_text(out / f"{c}.skipped.json", json.dumps(
             {"category": c, "instances_skipped": clouds[c].skipped if c in clouds else []}, indent=2) + "\n")
 
     manifest = {
@@ -238,7 +222,8 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                                                "ae_emb": ae_emb, "ae_width": ae_width}
                                               if method == "spd-ae" else {})},
         "inputs": inputs,
-        "versions": _versions(),
+        "versions": package_versions(("numpy", "scipy", "trimesh", "open3d", "open3d-cpu", "pymeshlab", "torch",
+                                      "ivfc"), python=True),
         "categories": {c: {"instances_used": len(reports[c]["instances_used"]),
                            "instances_skipped": len(reports[c]["instances_skipped"]),
                            "watertight": reports[c]["watertight"], "manifold": reports[c]["manifold"],
@@ -248,7 +233,5 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         "categories_without_prior": missing,
         **extra,
     }
-    tmp = out / ".manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, out / "manifest.json")
+    write_text(out / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     return manifest

@@ -264,8 +264,7 @@ def color_augment(rgb: torch.Tensor, rng: np.random.Generator, p: float = COLOR_
 
 def is_symmetric(meta: SampleMeta) -> bool:
     """y-symmetric for the loss and metrics: bottle/bowl/can, and a mug whose handle is not visible."""
-    cat = meta.category
-    return cat in cv.SYMMETRIC or (cat == "mug" and not meta.handle_visible)
+    return cv.is_symmetric(meta.category, meta.handle_visible)
 
 
 def model_points(maps: dict, meta: SampleMeta, rng: np.random.Generator, n: int = N_POINTS) -> np.ndarray:

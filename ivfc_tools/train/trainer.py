@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pickle
 import random
 import re
@@ -27,6 +26,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from .. import fsutil
 from ..errors import IvfcError, one_line
 from ..safeload import UnsafePickleError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
@@ -38,13 +38,13 @@ CONFIG = "config.json"
 LOG = "log.jsonl"
 
 PRESETS: dict[str, dict] = {
-    # the paper's setting (REFERENCE §4): 300 epochs of 16k images, batch 48, Ranger lr 1e-3 wd 0.01
+    # the paper's schedule (GIVEPose engine/train.py): 300 epochs of 16k images, batch 48, Ranger lr 1e-3
     "paper": dict(model="paper", batch_size=48, lr=1e-3, weight_decay=0.01, epochs=300, iters=None,
                   epoch_samples=16000, warmup=100, anneal_from=0.72, clip=5.0, workers=8, threads=None, cache=False,
                   dzi=(0.25, 0.25)),
-    # ~4 minutes on 2 CPU cores (tiny ResNet, 96 px input, 24 px maps): data in the main process + one torch thread
-    # (robust when other jobs load the machine), decoded samples cached in memory; a short run needs a large lr and
-    # a weak DZI (the paper's +-0.25 crop jitter teaches translation too slowly for ~12 epochs)
+    # for 2 CPU cores (tiny ResNet, 96 px input, 24 px maps; the README gives its time): data in the main process
+    # + one torch thread (robust when other jobs load the machine), decoded samples cached in memory; a short run
+    # needs a large lr and a weak DZI (the paper's +-0.25 crop jitter teaches translation too slowly for ~12 epochs)
     "cpu-small": dict(model="cpu-small", batch_size=16, lr=5e-3, weight_decay=0.01, epochs=None, iters=900,
                       epoch_samples=None, warmup=50, anneal_from=0.6, clip=5.0, workers=0, threads=1, cache=True,
                       dzi=(0.05, 0.05)),
@@ -212,9 +212,8 @@ def _set_rng_state(st: dict) -> None:
 
 
 def save_atomic(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with fsutil.atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _trim_log(path: Path, last_iter: int) -> None:
@@ -222,9 +221,7 @@ def _trim_log(path: Path, last_iter: int) -> None:
     if not path.exists():
         return
     keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["iter"] <= last_iter]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(ln + "\n" for ln in keep))
-    os.replace(tmp, path)
+    fsutil.write_text(path, "".join(ln + "\n" for ln in keep))
 
 
 def _unsafe_globals(path) -> list[str]:
@@ -321,9 +318,7 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
         _trim_log(run / LOG, it)
     else:
         (run / LOG).unlink(missing_ok=True)
-        tmp = run / (CONFIG + ".tmp")
-        tmp.write_text(json.dumps(config, indent=1) + "\n")
-        os.replace(tmp, run / CONFIG)
+        fsutil.write_text(run / CONFIG, json.dumps(config, indent=1) + "\n")
 
     def checkpoint():
         save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
