@@ -194,6 +194,8 @@ EXR_META_ATTR = "ivfc"
 MEMBER_MAPS = "maps.exr"
 MEMBER_RGB = "rgb.png"
 MEMBER_JSON = "json"
+MEMBER_POINTS = "points.npy"
+"""Optional member: (1024, 3) float32 points on the instance model's surface, NOCS frame of the sample's pose."""
 SHARD_PATTERN = "{dataset}-{split}-{index:06d}.tar"
 
 DATASETS: tuple[str, ...] = ("real275", "camera25", "wild6d")

@@ -21,7 +21,7 @@ def shards(tmp_path_factory):
 
 
 def _samples(shards, train, epoch=0, seed=0):
-    ds = D.ShardDataset(shards, input_size=64, train=train, seed=seed)
+    ds = D.ShardDataset(shards, input_size=64, train=train, seed=seed, per_image=False)
     ds.set_epoch(epoch)
     return {s["key"]: s for s in ds}
 
@@ -125,7 +125,7 @@ def test_dzi_outside_stored_crop_reads_zero():
 
 
 def test_samples_seeded_and_independent_of_worker_count(shards):
-    ds = D.ShardDataset(shards, input_size=64, train=True, seed=5)
+    ds = D.ShardDataset(shards, input_size=64, train=True, seed=5, per_image=False)
     ds.set_epoch(2)
 
     def by_key(workers):
@@ -143,30 +143,6 @@ def test_samples_seeded_and_independent_of_worker_count(shards):
     k = sorted(a)[0]
     torch.testing.assert_close(a[k]["rgb"], c[k]["rgb"], rtol=0, atol=0)
     assert not torch.equal(a[k]["rgb"], d[k]["rgb"])
-
-
-def test_split_plan_covers_every_sample_once():
-    for counts in ([5, 5, 5, 3], [7], [2, 9]):
-        for units in (1, 2, 3, 5):
-            seen = []
-            for u in range(units):
-                mine = [(i, j) for i, first, stride in D.plan(counts, u, units)
-                        for j in range(first, counts[i], stride)]
-                assert D.planned_count(counts, u, units) == len(mine)
-                seen += mine
-            assert sorted(seen) == [(i, j) for i, n in enumerate(counts) for j in range(n)]
-    assert D.batch_order([2, 1, 3]) == [0, 1, 2, 0, 2, 2]
-
-
-def test_skip_batches_resumes_the_same_stream(shards):
-    ds = D.ShardDataset(shards, input_size=64, train=True, seed=1, shuffle_buffer=4)
-    ds.set_epoch(0)
-    full = [r["__key__"] for r in ds.raw_samples(1, 2)]
-    ds.set_epoch(0, skip_batches=3, batch_size=2)
-    # units 0 and 1 alternate batches: the first 3 batches are u0, u1, u0 -> unit 1 skips 1 batch of 2
-    tail = [r["__key__"] for r in ds.raw_samples(1, 2)]
-    assert tail == full[2:]
-    assert ds.batches_per_epoch(2, 2) == sum(n // 2 for n in ds.unit_counts(2))
 
 
 def test_mean_sizes_and_bad_input(shards, tmp_path):
@@ -201,7 +177,7 @@ def test_real_render_shards_geometry():
 def test_map_size_and_cache_give_the_same_samples(shards):
     """map_size 24: maps, masks and coord2d at 24 x 24 on the same crop (pixels still project onto their source
     pixels); cache=True (decoded once, shared by forked workers) yields exactly the cache=False samples."""
-    kw = dict(input_size=48, train=True, seed=4, map_size=24)
+    kw = dict(input_size=48, train=True, seed=4, map_size=24, per_image=False)
     plain = D.ShardDataset(shards, **kw)
     plain.set_epoch(1)
     a = {s["key"]: s for s in plain}

@@ -22,7 +22,7 @@ SMALL = dict(pose_channels=16, pose_fc=(64, 32))
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("loop")
-    return (write_shards(root / "train", 8, per_shard=4, seed=11, split="train"),
+    return (write_shards(root / "train", 8, per_shard=4, seed=11, split="train", per_frame=1),
             write_shards(root / "test", 6, per_shard=6, seed=12, split="test"))
 
 

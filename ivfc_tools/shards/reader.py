@@ -78,7 +78,7 @@ def count_samples(path) -> int:
 
 def decode_members(members: dict[str, bytes], where: str) -> Sample:
     """A sample's members -> :class:`Sample` (channels name -> (h, w) float32, meta from the ``json`` member,
-    rgb (h, w, 3) uint8). ``where`` (e.g. ``'<shard>: sample <key>'``) starts every error message."""
+    rgb (h, w, 3) uint8, points (n, 3) float32 from the optional ``points.npy`` member). ``where`` (e.g. ``'<shard>: sample <key>'``) starts every error message."""
     missing = [m for m in MEMBERS if m not in members]
     if missing:
         raise ShardError(f"{where}: missing member(s) {', '.join(missing)}")
@@ -88,4 +88,13 @@ def decode_members(members: dict[str, bytes], where: str) -> Sample:
         rgb = np.asarray(Image.open(io.BytesIO(members[cv.MEMBER_RGB])).convert("RGB"))
     except Exception as e:  # EXR or PNG decoding
         raise ShardError(f"{where}: cannot decode ({e})") from None
-    return Sample(meta, channels, rgb)
+    points = None
+    if cv.MEMBER_POINTS in members:
+        try:
+            points = np.load(io.BytesIO(members[cv.MEMBER_POINTS]), allow_pickle=False)
+        except Exception as e:  # not an .npy array (pickled objects are refused)
+            raise ShardError(f"{where}: cannot decode {cv.MEMBER_POINTS} ({e})") from None
+        if points.ndim != 2 or points.shape[1] != 3 or points.dtype != np.float32 or not np.isfinite(points).all():
+            raise ShardError(f"{where}: {cv.MEMBER_POINTS} must hold finite (n, 3) float32 points, got "
+                             f"{points.dtype} {points.shape}")
+    return Sample(meta, channels, rgb, points)

@@ -166,11 +166,14 @@ class SampleMeta:
 @dataclass
 class Sample:
     """A sample in memory. meta : :class:`SampleMeta`; channels : name -> (map, map) array (conventions channel
-    names; float32 maps and depth, masks bool or 0/1 float32); rgb : (rgb, rgb, 3) uint8 crop."""
+    names; float32 maps and depth, masks bool or 0/1 float32); rgb : (rgb, rgb, 3) uint8 crop; points : (n, 3)
+    float32 points on the instance model's surface in the NOCS frame of the pose (the ``points.npy`` member),
+    or None (no instance model, or a shard rendered without them)."""
 
     meta: SampleMeta
     channels: dict
     rgb: np.ndarray
+    points: np.ndarray | None = None
 
     @property
     def key(self) -> str:

@@ -22,6 +22,15 @@ def _train_options(f):
         click.option("--lr", type=float, default=None),
         click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes."),
         click.option("--seed", type=int, default=0, show_default=True),
+        click.option("--mix", default=None,
+                     help="Share of each --shards source in an epoch's images, e.g. camera:3,real:1 (GIVEPose's "
+                          "CAMERA:Real); default: in proportion to their images."),
+        click.option("--sample-per", type=click.Choice(["image", "instance"]), default="image", show_default=True,
+                     help="image: each draw is an image and one random annotated instance of it (GIVEPose); "
+                          "instance: every instance is drawn on its own."),
+        click.option("--mug-handle", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="GIVEPose's Real/mug_handle.pkl: REAL275 train mugs take their handle visibility "
+                          "from it (handle not visible: y-symmetric target)."),
         click.option("--pretrained", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Local timm/torchvision backbone state dict."),
         click.option("--resume", is_flag=True, help="Continue the checkpoint in --out exactly."),
@@ -33,21 +42,24 @@ def _train_options(f):
 
 
 @click.command("train")
-@click.option("--shards", required=True, help="Training shards: a directory, glob, file or comma-separated list.")
+@click.option("--shards", required=True,
+              help="Training shards: a directory, glob, file or comma-separated list; or named sources "
+                   "NAME=DIR,... (e.g. camera=DIR,real=DIR) to mix with --mix.")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="Run directory.")
 @click.option("--variant", type=click.Choice(VARIANTS), default="givepose", show_default=True,
               help="Paper Tab. 5 row: givepose A0, no-nocs B0, no-ivfc B1, concat B2, cae C0, vit-ae C1, ball D0.")
 @click.option("--oracle", type=click.Choice([o for o in ORACLES if o]), default=None,
               help="Train only the pose head on the ground-truth map (Fig. 4).")
 @_train_options
-def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, workers, seed, pretrained, resume,
-          quiet):
+def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, workers, seed, mix, sample_per,
+          mug_handle, pretrained, resume, quiet):
     """Train GIVEPose on ivfc shards (checkpoints, log.jsonl and config.json in --out)."""
     from .trainer import TrainConfig, train as run_train
     try:
         run = run_train(TrainConfig(shards=shards, out=out, preset=preset, variant=variant, oracle=oracle,
                                     epochs=epochs, iters=iters, batch_size=batch_size, lr=lr, workers=workers,
-                                    seed=seed, pretrained=pretrained), progress=not quiet, resume=resume)
+                                    seed=seed, pretrained=pretrained, mix=mix, per_image=sample_per == "image",
+                                    mug_handle=mug_handle), progress=not quiet, resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"run: {run} (checkpoint.pt, log.jsonl, config.json)")
@@ -100,7 +112,8 @@ def experiment():
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @click.option("--maps", default="nocs,ivfc,ball", show_default=True, help="Comma-separated GT maps to compare.")
 @_train_options
-def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, workers, seed, pretrained, resume, quiet):
+def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, workers, seed, mix, sample_per, mug_handle,
+           pretrained, resume, quiet):
     """Fig. 4: pose head alone on GT NOCS vs IVFC vs Ball maps, same budget; table and plot in --out."""
     from .experiment import run_oracle
     names = tuple(m.strip() for m in maps.split(",") if m.strip())
@@ -109,7 +122,8 @@ def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, worke
         raise click.BadParameter(f"unknown map(s) {bad}; use nocs, ivfc, ball", param_hint="--maps")
     try:
         run_oracle(shards, test, out, maps=names, progress=not quiet, preset=preset, epochs=epochs, iters=iters,
-                   batch_size=batch_size, lr=lr, workers=workers, seed=seed, resume=resume)
+                   batch_size=batch_size, lr=lr, workers=workers, seed=seed, mix=mix,
+                   per_image=sample_per == "image", mug_handle=mug_handle, resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"oracle comparison: {out}/oracle.md, oracle.png, oracle.json")

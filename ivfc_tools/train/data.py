@@ -1,15 +1,17 @@
-"""Training data from ``ivfc render`` shards, as a pipeline of small generator stages (webdataset style).
+"""Training data from ``ivfc render`` shards, as small stages.
 
-``shards -> (split over ranks and DataLoader workers) -> raw samples (tar members grouped by key) -> shuffle ->
-decode (EXR / PNG / JSON) -> crop (DZI at train time) + resize -> colour augmentation -> targets -> collate``.
+``sources -> shard index -> epoch draws (.sampling: mix, per-image instance, shuffle; split over ranks and
+DataLoader workers by batch) -> members read by offset -> decode (EXR / PNG / JSON / points) -> crop (DZI at
+train time) + resize -> colour augmentation -> targets -> collate``.
 
-Crops. A shard sample stores a square crop around the bbox centre of side 2.0 x max(bbox w, h) (``crop.box_xyxy``)
-with the maps at ``crop.map_size`` through ``crop.K_map`` and the RGB at ``crop.rgb_size`` through ``crop.K_rgb``.
+Crops. A shard sample stores a square crop around the bbox centre of side pad x max(bbox w, h) (``crop.box_xyxy``;
+``ivfc render --pad``, 2.5 by default, holds every DZI crop below) with the maps at ``crop.map_size`` through ``crop.K_map`` and the RGB at ``crop.rgb_size`` through ``crop.K_rgb``.
 From it we cut the network's square input crop (centre c, side L in source pixels):
 
 * train: GIVEPose/GDR-Net dynamic zoom-in (DZI, uniform): L = 1.5 max(w, h) (1 + U(-0.25, 0.25)),
-  c = bbox centre + (w, h) * U(-0.25, 0.25)^2. Parts of the DZI crop that fall outside the stored crop (possible
-  when shift and scale are both large) read as zero (RGB black, maps and masks 0), since they were not stored.
+  c = bbox centre + (w, h) * U(-0.25, 0.25) per axis. The crop reaches at most (0.25 + 1.875 / 2) max(w, h) from
+  the bbox centre, inside a stored crop of pad >= 2.375; parts outside the stored crop (smaller pads) read as zero
+  (RGB black, maps and masks 0), since they were not stored.
 * eval: c = bbox centre, L = 1.5 max(w, h) (no augmentation).
 
 The RGB is resampled bilinearly to ``input_size`` and the maps/masks by nearest neighbour to ``map_size`` x
@@ -21,7 +23,8 @@ main process before DataLoader workers fork) and keeps the decoded arrays in mem
 later epochs skip tar reading and EXR/PNG decoding. Order, augmentation and outputs are identical to cache=False.
 
 Randomness. Every random draw of a sample (DZI, colour, model points) comes from a generator seeded by
-(seed, epoch, crc32(sample key)), so a sample's content does not depend on worker count, rank or order.
+(seed, epoch, crc32(sample key), draw position), so a sample's content does not depend on worker count or rank,
+and an image drawn twice in an epoch gets two augmentations.
 
 Category mean size. ``category_mean_sizes(shards)`` is the per-class mean of the stored unit-norm NOCS extents
 over the training shards (a class absent from them gets the cube's (1, 1, 1)/sqrt(3)); the trainer stores it in
@@ -33,9 +36,9 @@ the JSON ``image_size`` if present, else the dataset's frame size (640 x 480; Wi
 """
 from __future__ import annotations
 
+import dataclasses
 import glob
 import os
-import random
 import zlib
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -48,10 +51,11 @@ from torch.utils.data import IterableDataset, get_worker_info
 from ..errors import IvfcError
 from .. import conventions as cv
 from ..shards import ShardError
-from ..shards.reader import count_samples as _count_samples
 from ..shards.reader import decode_members, iter_shard
 from ..shards.sample import SampleMeta
 from .geometry import ego_to_allo
+from .sampling import (Entry, EpochPlan, SamplingError, index_shard, parse_mix, parse_sources, read_entry,
+                       unit_positions)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -96,23 +100,14 @@ def list_shards(spec: str | os.PathLike | Iterable[str | os.PathLike]) -> list[s
     return out
 
 
-def _shard_samples(shard: str, first: int = 0, stride: int = 1, suffixes=None):
+def _shard_samples(shard: str, suffixes=None):
     """:func:`ivfc_tools.shards.reader.iter_shard` with its errors as :class:`DataError`."""
     try:
-        yield from iter_shard(shard, first, stride, suffixes)
+        yield from iter_shard(shard, suffixes=suffixes)
     except ShardError as e:
         raise DataError(str(e)) from None
 
 
-def count_samples(shard: str) -> int:
-    """Number of samples of a shard tar, from its member headers only."""
-    try:
-        return _count_samples(shard)
-    except ShardError as e:
-        raise DataError(str(e)) from None
-
-
-# ----------------------------------------------------------------------------------------- splitting
 def unit_info() -> tuple[int, int]:
     """(unit, units): this process's index among all data-reading processes (ranks x DataLoader workers)."""
     rank, world = 0, 1
@@ -123,65 +118,14 @@ def unit_info() -> tuple[int, int]:
     return rank * nw + wid, world * nw
 
 
-def plan(counts: list[int], unit: int, units: int) -> list[tuple[int, int, int]]:
-    """Which samples a unit reads: list of (shard index, first sample, stride) over shards with ``counts`` samples.
-
-    With at least as many shards as units, whole shards are dealt out (shard i to unit i % units). With fewer
-    shards, every unit reads every shard and keeps the samples whose running index i has i % units == unit.
-    """
-    if len(counts) >= units:
-        return [(i, 0, 1) for i in range(unit, len(counts), units)]
-    out, base = [], 0
-    for i, n in enumerate(counts):
-        first = (unit - base) % units
-        if first < n:
-            out.append((i, first, units))
-        base += n
-    return out
-
-
-def planned_count(counts: list[int], unit: int, units: int) -> int:
-    """Number of samples unit reads under :func:`plan`."""
-    return sum(len(range(first, counts[i], stride)) for i, first, stride in plan(counts, unit, units))
-
-
-def batch_order(per_unit_batches: list[int]) -> list[int]:
-    """Unit that yields each batch when a DataLoader round-robins over workers with these batch counts."""
-    order = []
-    for r in range(max(per_unit_batches, default=0)):
-        order += [u for u, n in enumerate(per_unit_batches) if r < n]
-    return order
-
-
-# ----------------------------------------------------------------------------------------- stages
-def iter_raw(shard: str, first: int = 0, stride: int = 1) -> Iterator[dict]:
-    """Samples of one shard as dicts {'__key__', '__shard__', member suffix -> bytes}, every ``stride``-th from
-    ``first``; members of a sample are consecutive in the tar (webdataset convention)."""
-    for key, members in _shard_samples(shard, first, stride):
-        yield {"__key__": key, "__shard__": shard, **members}
-
-
-def shuffle(samples: Iterable[dict], bufsize: int, rng: random.Random) -> Iterator[dict]:
-    """Shuffle-buffer stage (webdataset's): keeps ``bufsize`` samples, yields a random one per new sample."""
-    buf: list[dict] = []
-    for s in samples:
-        if len(buf) < bufsize:
-            buf.append(s)
-            continue
-        i = rng.randrange(len(buf))
-        buf[i], s = s, buf[i]
-        yield s
-    rng.shuffle(buf)
-    yield from buf
-
-
 MAP_CHANNELS = tuple(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]) + tuple(cv.MASK_CHANNELS)
 """Channels of the resampled map stack: 9 coordinates (nocs, ivfc, ball) then the 4 masks."""
 
 
 def decode(raw: dict) -> dict:
     """Raw members -> {'meta': SampleMeta, 'maps': channel -> (h, w) float32, 'rgb': (h, w, 3) uint8,
-    'stack': (13, h, w) float32 of MAP_CHANNELS (the 'maps' arrays are views of it), 'rgb_chw': (3, h, w) uint8}."""
+    'stack': (13, h, w) float32 of MAP_CHANNELS (the 'maps' arrays are views of it), 'rgb_chw': (3, h, w) uint8,
+    'points': (n, 3) float32 stored model points or None}."""
     where = f"{raw['__shard__']}: sample {raw['__key__']}"
     try:
         smp = decode_members(raw, where)
@@ -194,12 +138,13 @@ def decode(raw: dict) -> dict:
     stack = torch.from_numpy(np.stack([maps[c] for c in MAP_CHANNELS]).astype(np.float32))
     maps = {c: stack[i].numpy() for i, c in enumerate(MAP_CHANNELS)}            # views into the stack
     rgb_chw = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))
-    return {"meta": meta, "maps": maps, "rgb": rgb, "key": raw["__key__"], "stack": stack, "rgb_chw": rgb_chw}
+    return {"meta": meta, "maps": maps, "rgb": rgb, "key": raw["__key__"], "stack": stack, "rgb_chw": rgb_chw,
+            "points": smp.points}
 
 
-def sample_rng(seed: int, epoch: int, key: str) -> np.random.Generator:
-    """The generator of all random draws of one sample: seeded by (seed, epoch, crc32(key))."""
-    return np.random.default_rng([int(seed), int(epoch), zlib.crc32(key.encode())])
+def sample_rng(seed: int, epoch: int, key: str, draw: int = 0) -> np.random.Generator:
+    """The generator of all random draws of one sample: seeded by (seed, epoch, crc32(key), draw position)."""
+    return np.random.default_rng([int(seed), int(epoch), zlib.crc32(key.encode()), int(draw)])
 
 
 def bbox_center_size(bbox_xyxy) -> tuple[np.ndarray, float, float]:
@@ -268,9 +213,16 @@ def is_symmetric(meta: SampleMeta) -> bool:
     return cat in cv.SYMMETRIC or (cat == "mug" and not meta.handle_visible)
 
 
-def model_points(maps: dict, meta: SampleMeta, rng: np.random.Generator, n: int = N_POINTS) -> np.ndarray:
-    """(n, 3) float32 NOCS points drawn from the stored amodal NOCS map's covered pixels (the IVFC map's where
+def model_points(dec: dict, rng: np.random.Generator, n: int = N_POINTS) -> np.ndarray:
+    """(n, 3) float32 NOCS points of the instance model: the sample's stored ``points.npy`` (sampled on the
+    instance mesh by ``ivfc render``, as GIVEPose's 1024 model points of ``obj_models/*.pkl``); n drawn from
+    them if they hold another count. Shards without them (no instance model, e.g. Wild6D, or rendered before
+    the member existed): drawn from the stored amodal NOCS map's covered pixels (the IVFC map's where
     ``has_nocs`` is false or the NOCS map is empty), with replacement only if fewer than n pixels are covered."""
+    pts = dec.get("points")
+    if pts is not None:
+        return pts if len(pts) == n else pts[rng.choice(len(pts), size=n, replace=len(pts) < n)]
+    maps, meta = dec["maps"], dec["meta"]
     order = ("nocs", "ivfc", "ball") if meta.has_nocs else ("ivfc", "ball")
     for m in order:
         mask = maps[f"mask.{m}"] > 0.5
@@ -281,18 +233,28 @@ def model_points(maps: dict, meta: SampleMeta, rng: np.random.Generator, n: int 
     raise DataError(f"sample {meta.key}: no covered pixel in any coordinate map")
 
 
+def points_size(points: np.ndarray) -> np.ndarray:
+    """(3,) extents of model points as GIVEPose's size target (``load_data_nocs.py`` ``get_fs_net_scale``):
+    x = 2 max |x| (about the model's y axis, which matters for a mug re-centred on its body), y and z = max - min."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.array([2 * np.abs(p[:, 0]).max(), np.ptp(p[:, 1]), np.ptp(p[:, 2])])
+
+
 _MEAN = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
 _STD = torch.tensor(IMAGENET_STD).view(3, 1, 1)
 
 
 def make_sample(dec: dict, input_size: int, train: bool, seed: int, epoch: int,
                 mean_sizes: dict[int, np.ndarray], map_size: int = MAP_SIZE,
-                dzi: tuple[float, float] = (DZI_SCALE, DZI_SHIFT)) -> dict:
+                dzi: tuple[float, float] = (DZI_SCALE, DZI_SHIFT), draw: int = 0) -> dict:
     """Decoded sample -> the network's sample dict (one row of the batch contract; see :func:`collate`);
-    RGB at input_size, maps / masks / coord2d at map_size; dzi = (scale range, shift range) at train time."""
-    meta, maps = dec["meta"], dec["maps"]
+    RGB at input_size, maps / masks / coord2d at map_size; dzi = (scale range, shift range) at train time;
+    draw : the epoch position of this draw (seeds its augmentation with the key, so a repeat differs).
+    ``size`` is the extents of the model points (:func:`points_size`) where the sample stores them, else the
+    stored unit-norm NOCS extents."""
+    meta = dec["meta"]
     key = dec["key"]
-    rng = sample_rng(seed, epoch, key)
+    rng = sample_rng(seed, epoch, key, draw)
     center, side = dzi_crop(meta.bbox_xyxy, rng if train else None, *dzi)
     K = meta.K
     crop = meta.crop
@@ -311,6 +273,8 @@ def make_sample(dec: dict, input_size: int, train: bool, seed: int, epoch: int,
     t = torch.tensor(meta.t, dtype=torch.float32)
     s = meta.s
     cid = meta.class_id
+    points = model_points(dec, rng)
+    size = points_size(points) if dec.get("points") is not None else meta.size
     sample = {
         "rgb": rgb,
         "coord2d": torch.from_numpy(coord2d),
@@ -321,9 +285,9 @@ def make_sample(dec: dict, input_size: int, train: bool, seed: int, epoch: int,
         "t": t,
         "s": torch.tensor(s, dtype=torch.float32),
         "t_over_s": t / s,
-        "size": torch.tensor(meta.size, dtype=torch.float32),
+        "size": torch.tensor(size, dtype=torch.float32),
         "mean_size": torch.as_tensor(np.asarray(mean_sizes[cid]), dtype=torch.float32),
-        "points": torch.from_numpy(model_points(maps, meta, rng)),
+        "points": torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32)),
         "K": torch.from_numpy(K.astype(np.float32)),
         "crop_center": torch.from_numpy(center.astype(np.float32)),
         "crop_size": torch.tensor(side, dtype=torch.float32),
@@ -367,99 +331,106 @@ def category_mean_sizes(shards: list[str]) -> dict[int, list[float]]:
     return {cid: (sums[cid] / counts[cid] if counts[cid] else UNIT_CUBE_SIZE).tolist() for cid in sums}
 
 
+# ----------------------------------------------------------------------------------------- mug handles
+def read_mug_handle(path) -> dict[str, list[int]]:
+    """GIVEPose's ``Real/mug_handle.pkl`` -> {'<scene>_res': per-frame handle visibility (1 visible, 0 not)},
+    read with the dataset readers' pickle reader; DataError naming the file if it is not such a table."""
+    from ..datasets.io import DatasetError, read_pkl
+
+    try:
+        raw = read_pkl(path)
+    except DatasetError as e:
+        raise DataError(str(e)) from None
+    try:
+        if not isinstance(raw, dict):
+            raise ValueError(f"expected a dict, got {type(raw).__name__}")
+        return {str(k): [int(v) for v in np.asarray(vals).reshape(-1)] for k, vals in raw.items()}
+    except (TypeError, ValueError) as e:
+        raise DataError(f"{path}: not a mug handle table {{'<scene>_res': [0/1 per frame]}} ({e})") from None
+
+
+def mug_handle_visible(table: dict[str, list[int]], meta: SampleMeta, where: str) -> bool:
+    """Handle visibility of a REAL275 train mug from the table, looked up as GIVEPose's loader does
+    (``mug_sym['<scene>_res'][int(<frame id>)]``, ``datasets/load_data_nocs.py``); other samples keep theirs."""
+    if not (meta.category == "mug" and meta.dataset == "real275" and meta.split == "train"):
+        return meta.handle_visible
+    scene, _, frame_id = meta.frame.rpartition("/")
+    row = table.get(f"{scene}_res")
+    try:
+        return bool(row[int(frame_id)])
+    except (TypeError, ValueError, IndexError):
+        raise DataError(f"{where}: mug handle table has no entry {scene}_res[{frame_id}] for this frame") from None
+
+
 # ----------------------------------------------------------------------------------------- dataset
 class ShardDataset(IterableDataset):
-    """Samples of ivfc shards for GIVEPose training (``train=True``: shuffled, DZI, colour aug) or evaluation
-    (``train=False``: shard order, eval crop, no augmentation). One pass per iteration (an epoch).
+    """Samples of ivfc shards for GIVEPose training (``train=True``: draws of :mod:`.sampling`, DZI, colour aug)
+    or evaluation (``train=False``: every instance once in shard order, eval crop, no augmentation). One epoch
+    per iteration.
 
-    shards      : anything :func:`list_shards` accepts; input_size : RGB side S (px); seed : base seed
+    shards      : training sources (``'camera=DIR,real=DIR'``, :func:`.sampling.parse_sources`) or anything
+                  :func:`list_shards` accepts; mix : {source: weight} or ``'camera:3,real:1'``
+    epoch_images: images drawn per epoch (None: every image of every source once)
+    per_image   : one random instance per image per draw (GIVEPose); False: every instance is drawn on its own
+    input_size  : RGB side S (px); seed : base seed
     mean_sizes  : class id -> (3,) category mean size (default: :func:`category_mean_sizes` of these shards)
-    shuffle_buffer : samples held by each worker's shuffle buffer (train only)
     map_size    : side of the output maps / masks / coord2d (the model's map_size)
     cache       : keep decoded samples in memory after their first decode (see the module docstring)
     dzi         : (scale range, shift range) of the train-time DZI (GIVEPose: 0.25, 0.25)
-    Use :meth:`set_epoch` before each epoch; ``skip_batches`` resumes mid-epoch exactly (same batch size and
-    worker count) without decoding the skipped samples.
+    mug_handle  : GIVEPose's ``Real/mug_handle.pkl``: REAL275 train mugs take their handle visibility from it
+    Use :meth:`set_epoch` before each epoch; ``skip_batches`` resumes mid-epoch exactly (same batch size; any
+    worker count) without reading the skipped samples.
     """
 
     def __init__(self, shards, input_size: int = 256, train: bool = True, seed: int = 0,
-                 mean_sizes: dict | None = None, shuffle_buffer: int = 256, map_size: int = MAP_SIZE,
-                 cache: bool = False, dzi: tuple[float, float] = (DZI_SCALE, DZI_SHIFT)):
+                 mean_sizes: dict | None = None, map_size: int = MAP_SIZE, cache: bool = False,
+                 dzi: tuple[float, float] = (DZI_SCALE, DZI_SHIFT), mix=None, epoch_images: int | None = None,
+                 per_image: bool = True, mug_handle=None):
         super().__init__()
-        self.shards = list_shards(shards)
-        self.counts = [count_samples(s) for s in self.shards]
+        sources = {name: list_shards(locs) for name, locs in parse_sources(shards).items()}
+        self.shards = [s for v in sources.values() for s in v]
+        try:
+            entries = {name: [e for sh in v for e in index_shard(sh)] for name, v in sources.items()}
+            self.plan = EpochPlan(entries, seed, parse_mix(mix, sources) if train else None, epoch_images,
+                                  per_image, train)
+        except SamplingError as e:
+            raise DataError(str(e)) from None
         self.input_size = int(input_size)
         self.train = bool(train)
         self.seed = int(seed)
         ms = mean_sizes if mean_sizes is not None else category_mean_sizes(self.shards)
         self.mean_sizes = {int(k): np.asarray(v, dtype=np.float32) for k, v in ms.items()}
-        self.shuffle_buffer = int(shuffle_buffer)
         self.map_size = int(map_size)
         self.cache = bool(cache)
         self.dzi = (float(dzi[0]), float(dzi[1]))
+        self.mug_handle = read_mug_handle(mug_handle) if mug_handle else None
         self._decoded: dict[tuple[str, str], dict] = {}
         self.epoch = 0
         self.skip_batches = 0
         self.batch_size = 1
 
     def __len__(self) -> int:
-        return sum(self.counts)
+        """Draws per epoch."""
+        return len(self.plan)
+
+    def source_counts(self) -> dict[str, int]:
+        """Draws per epoch of each source."""
+        return dict(zip(self.plan.names, self.plan.counts))
 
     def set_epoch(self, epoch: int, skip_batches: int = 0, batch_size: int = 1) -> None:
-        """Epoch number (shard order, shuffle and augmentation seeds) and batches already consumed in it."""
+        """Epoch number (draws and augmentation seeds), batches already consumed in it and the batch size."""
         self.epoch, self.skip_batches, self.batch_size = int(epoch), int(skip_batches), int(batch_size)
 
-    def _shard_order(self) -> list[int]:
-        order = list(range(len(self.shards)))
-        if self.train:
-            random.Random(self.seed * 1_000_003 + self.epoch).shuffle(order)
-        return order
+    def batches_per_epoch(self, batch_size: int, drop_last: bool = True) -> int:
+        """Batches a DataLoader(batch_size) yields per epoch over this dataset (any worker count)."""
+        n = len(self)
+        return n // batch_size if drop_last else -(-n // batch_size)
 
-    def unit_counts(self, units: int) -> list[int]:
-        """Samples each of ``units`` readers gets this epoch."""
-        order = self._shard_order()
-        counts = [self.counts[i] for i in order]
-        return [planned_count(counts, u, units) for u in range(units)]
-
-    def batches_per_epoch(self, batch_size: int, workers: int, drop_last: bool = True) -> int:
-        """Batches a DataLoader(batch_size, num_workers=workers) yields per epoch over this dataset."""
-        per = self.unit_counts(max(1, workers))
-        return sum(n // batch_size if drop_last else -(-n // batch_size) for n in per)
-
-    def _skip_samples(self, unit: int, units: int) -> int:
-        if not self.skip_batches:
-            return 0
-        per = [n // self.batch_size for n in self.unit_counts(units)]
-        done = batch_order(per)[: self.skip_batches]
-        return done.count(unit) * self.batch_size
-
-    def raw_samples(self, unit: int = 0, units: int = 1) -> Iterator[dict]:
-        """Raw samples of one unit for this epoch (shard split, shuffle, skip), before decoding."""
-        order = self._shard_order()
-        shards = [self.shards[i] for i in order]
-        counts = [self.counts[i] for i in order]
-
-        def gen():
-            for i, first, stride in plan(counts, unit, units):
-                if self.cache and shards[i] in self._cached_shards:
-                    keys = self._cached_shards[shards[i]][first::stride]
-                    yield from ({"__key__": k, "__shard__": shards[i], "__cached__": True} for k in keys)
-                else:
-                    yield from iter_raw(shards[i], first, stride)
-
-        it = gen()
-        if self.train:
-            it = shuffle(it, self.shuffle_buffer, random.Random(f"{self.seed}/{self.epoch}/{unit}"))
-        skip = self._skip_samples(unit, units)
-        for j, raw in enumerate(it):
-            if j >= skip:
-                yield raw
-
-    @property
-    def _cached_shards(self) -> dict[str, list[str]]:
-        if not hasattr(self, "_shard_keys"):
-            self._shard_keys: dict[str, list[str]] = {}
-        return self._shard_keys
+    def draws(self, unit: int = 0, units: int = 1) -> Iterator[tuple[int, Entry]]:
+        """(epoch position, Entry) of the draws one reader unit yields this epoch (after the skipped batches)."""
+        draws = self.plan.draws(self.epoch)
+        for pos in unit_positions(len(draws), self.batch_size, unit, units, self.skip_batches, self.train):
+            yield pos, draws[pos]
 
     def fill_cache(self, progress: bool = False) -> None:
         """Decode every sample of every shard into the in-memory cache now (no-op without ``cache``). Call it in
@@ -467,27 +438,27 @@ class ShardDataset(IterableDataset):
         if not self.cache:
             return
         from tqdm import tqdm
-        bar = tqdm(total=len(self), desc="decode", unit="sample", disable=not progress, dynamic_ncols=True)
-        for shard in self.shards:
-            if shard in self._cached_shards:
-                bar.update(len(self._cached_shards[shard]))
-                continue
-            keys = []
-            for raw in iter_raw(shard):
-                self._decoded[(shard, raw["__key__"])] = decode(raw)
-                keys.append(raw["__key__"])
-                bar.update(1)
-            self._cached_shards[shard] = keys
-        bar.close()
+        todo = [e for im in self.plan.images for g in im for e in g if (e.shard, e.key) not in self._decoded]
+        for e in tqdm(todo, desc="decode", unit="sample", disable=not progress, dynamic_ncols=True):
+            self._decoded[(e.shard, e.key)] = self._read(e)
 
-    def _decode(self, raw: dict) -> dict:
-        if raw.get("__cached__"):
-            return self._decoded[(raw["__shard__"], raw["__key__"])]
-        return decode(raw)
+    def _read(self, e: Entry) -> dict:
+        try:
+            raw = read_entry(e)
+        except SamplingError as err:
+            raise DataError(str(err)) from None
+        dec = decode(raw)
+        if self.mug_handle is not None:
+            meta = dec["meta"]
+            hv = mug_handle_visible(self.mug_handle, meta, f"{e.shard}: sample {e.key}")
+            if hv != meta.handle_visible:
+                dec["meta"] = dataclasses.replace(meta, handle_visible=hv)
+        return dec
 
     def __iter__(self) -> Iterator[dict]:
         self.fill_cache()
         unit, units = unit_info()
-        for raw in self.raw_samples(unit, units):
-            yield make_sample(self._decode(raw), self.input_size, self.train, self.seed, self.epoch,
-                              self.mean_sizes, self.map_size, self.dzi)
+        for pos, e in self.draws(unit, units):
+            dec = self._decoded.get((e.shard, e.key)) or self._read(e)
+            yield make_sample(dec, self.input_size, self.train, self.seed, self.epoch, self.mean_sizes,
+                              self.map_size, self.dzi, pos)

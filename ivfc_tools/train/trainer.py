@@ -7,7 +7,7 @@ A run directory ``RUN`` holds
 * ``log.jsonl``     : one JSON line per logged step: iter, epoch, lr, seconds, and the mean of every loss term
   over the iterations since the previous line.
 ``resume=True`` continues from ``checkpoint.pt`` exactly (same data stream, same RNG states) provided the batch
-size and worker count are unchanged (the shard split across workers depends on the worker count).
+size is unchanged (the data stream does not depend on the worker count, see train/sampling.py).
 """
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from ..errors import IvfcError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
+from .sampling import parse_sources
 from .losses import compute_losses
 from .model import GIVEPose, ModelConfig
 
@@ -54,7 +55,7 @@ class TrainError(IvfcError, ValueError):
 @dataclass
 class TrainConfig:
     """Everything a run depends on. None fields take the preset's value (see PRESETS)."""
-    shards: list
+    shards: list                          # shard locations, or {source: locations} ('camera=DIR,real=DIR')
     out: str
     preset: str = "cpu-small"
     variant: str = "givepose"
@@ -74,6 +75,9 @@ class TrainConfig:
     threads: int | None = None            # torch intra-op threads (None in the preset: leave torch's default)
     cache: bool | None = None             # keep decoded training samples in memory (ShardDataset cache)
     dzi: tuple | None = None              # train-time DZI (scale range, shift range); GIVEPose (0.25, 0.25)
+    mix: str | dict | None = None         # source weights of an epoch's images ('camera:3,real:1'; None: by size)
+    per_image: bool = True                # one random instance per image per draw (GIVEPose); False: per instance
+    mug_handle: str | None = None         # GIVEPose's Real/mug_handle.pkl (REAL275 train mug handle visibility)
     log_every: int = 10
     ckpt_every: int = 200
     device: str | None = None
@@ -90,8 +94,12 @@ class TrainConfig:
                 d[k] = p[k]
         if d["epochs"] is None and d["iters"] is None:
             d["epochs"], d["iters"] = p["epochs"], p["iters"]
-        d["shards"] = list_shards(self.shards)
+        d["shards"] = {name: list_shards(locs) for name, locs in parse_sources(self.shards).items()}
         return TrainConfig(**d)
+
+    def all_shards(self) -> list[str]:
+        """Every training shard (of every source) of a resolved config."""
+        return [s for locs in self.shards.values() for s in locs]
 
     def model_config(self) -> ModelConfig:
         return ModelConfig.preset(PRESETS[self.preset]["model"], variant=self.variant, oracle=self.oracle,
@@ -252,30 +260,28 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
         saved = ckpt["config"]
-        for k in ("batch_size", "workers", "seed", "preset", "variant", "oracle"):
-            if saved["train"][k] != getattr(cfg, k):
-                raise TrainError(f"{ckpt_path}: was trained with {k}={saved['train'][k]!r}, not {getattr(cfg, k)!r}")
+        for k in ("batch_size", "seed", "preset", "variant", "oracle", "mix", "per_image", "epoch_samples"):
+            if saved["train"].get(k) != getattr(cfg, k):
+                raise TrainError(f"{ckpt_path}: was trained with {k}={saved['train'].get(k)!r}, "
+                                 f"not {getattr(cfg, k)!r}")
         mean_sizes = {int(k): v for k, v in saved["mean_sizes"].items()}
     else:
-        mean_sizes = category_mean_sizes(cfg.shards)
+        mean_sizes = category_mean_sizes(cfg.all_shards())
 
     ds = ShardDataset(cfg.shards, input_size=mcfg.input_size, train=True, seed=cfg.seed, mean_sizes=mean_sizes,
-                      map_size=mcfg.map_size, cache=bool(cfg.cache), dzi=tuple(cfg.dzi))
-    if cfg.cache:   # cached raw samples are tiny: shuffle the whole epoch (no shard-by-shard drift in a batch)
-        ds.shuffle_buffer = len(ds)
-    ipe = ds.batches_per_epoch(cfg.batch_size, cfg.workers)
-    if cfg.epoch_samples:
-        ipe = min(ipe, cfg.epoch_samples // cfg.batch_size)
+                      map_size=mcfg.map_size, cache=bool(cfg.cache), dzi=tuple(cfg.dzi), mix=cfg.mix,
+                      epoch_images=cfg.epoch_samples, per_image=cfg.per_image, mug_handle=cfg.mug_handle)
+    ipe = ds.batches_per_epoch(cfg.batch_size)
     if ipe < 1:
-        raise TrainError(f"{cfg.shards[0]}: {len(ds)} samples give no full batch of {cfg.batch_size} "
-                         f"with {cfg.workers} workers; lower --batch-size")
+        raise TrainError(f"{cfg.all_shards()[0]}: {len(ds)} draws per epoch give no full batch of "
+                         f"{cfg.batch_size}; lower --batch-size")
     total = int(cfg.iters) if cfg.iters else int(cfg.epochs) * ipe
 
     model = build_model(mcfg, cfg.seed, cfg.pretrained).to(device)
     opt, sched = build_optimizer(model, cfg, total)
     config = {"train": asdict(cfg), "model": mcfg.to_dict(), "mean_sizes": {str(k): list(map(float, v))
               for k, v in mean_sizes.items()}, "iters_per_epoch": ipe, "total_iters": total,
-              "samples": len(ds)}
+              "samples": len(ds), "source_draws": ds.source_counts()}
     it = epoch = in_epoch = 0
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])

@@ -1,0 +1,261 @@
+"""Which shard samples an epoch draws, in what order, and which reader draws each: the training sampler.
+
+Index. :func:`index_shard` lists a shard's samples from its tar headers only (key, and per member suffix the
+data offset and size), so a sample is read by position (:func:`read_entry`, ``os.pread``: no shared file offset
+between forked DataLoader workers). Samples group into images by key: ``conventions.sample_key`` is the frame
+path (``/`` -> ``_``) then ``_<label index>``, so an image's samples share the key without its last ``_<n>``;
+one image's samples may straddle two consecutive shards of a source.
+
+Sources and mix. ``'camera=DIR,real=DIR'`` names training sources (a name may repeat to add shards); a plain
+directory / glob / file list is one source. ``mix = {'camera': 3, 'real': 1}`` sets the share of each source in
+an epoch; without it each source contributes in proportion to its images (every image once per epoch).
+
+Epochs (train), as GIVEPose trains (``engine/train.py``: an epoch is a list of image indices, CAMERA:Real = 3:1,
+drawn by ``SubsetRandomSampler``; ``datasets/load_data_nocs.py``: one random annotated instance of the image
+per draw). An epoch of ``N`` images takes ``n_k`` of them from source k (``N`` split by the mix, largest
+remainder); source k's images come from an endless stream of seeded permutations of its images, epoch e taking
+stream positions ``[e n_k, (e + 1) n_k)`` (every image once before any repeats, as GIVEPose's without-replacement
+``random.sample``). The epoch's images are shuffled together (across sources, shards and frames), and draw i
+picks instance ``U{0..n_instances-1}`` of its image from a generator seeded by (seed, epoch, i). ``per_image
+False`` makes every instance its own image (one draw per instance and epoch). Eval: every instance once, in
+source, shard and tar order.
+
+Readers. Batch b holds draws ``[b B, (b + 1) B)``; reader unit u (of ``units`` = ranks x DataLoader workers)
+yields batches ``b = skip + u, skip + u + units, ...``. A DataLoader takes batches from its workers in turn, so
+the batches arrive in order b = skip, skip + 1, ... whatever the worker count, and resuming after ``skip``
+batches continues the same stream exactly.
+"""
+from __future__ import annotations
+
+import os
+import re
+import tarfile
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from ..errors import IvfcError
+from ..shards.reader import split_name
+
+
+class SamplingError(IvfcError, ValueError):
+    """Unusable sources, mix or shard index; the message is one line naming the shard or option."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One sample of a shard: key and members ((suffix, data offset, size), ...) in tar order."""
+
+    shard: str
+    key: str
+    members: tuple[tuple[str, int, int], ...]
+
+    @property
+    def image(self) -> str:
+        """The image (frame) the sample belongs to: its key without the trailing ``_<label index>``."""
+        return self.key.rsplit("_", 1)[0]
+
+
+def index_shard(path: str) -> list[Entry]:
+    """The samples of a shard from its member headers (no member data is read). SamplingError naming the shard
+    if it is unreadable or truncated (a member's data past the end of the file, or a cut-off header), a member is not named ``<key>.<suffix>``, or a sample's members are not
+    consecutive."""
+    out: list[Entry] = []
+    seen: set[str] = set()
+    cur, members = None, []
+    try:
+        end = os.path.getsize(path)
+        with tarfile.open(path, "r:") as tf:
+            for m in tf:
+                if not m.isfile():
+                    continue
+                key, suffix = split_name(m.name)
+                if not key or not suffix:
+                    raise SamplingError(f"{path}: member {m.name!r} is not named <key>.<suffix>")
+                if key != cur:
+                    if cur is not None:
+                        out.append(Entry(path, cur, tuple(members)))
+                    if key in seen:
+                        raise SamplingError(f"{path}: members of sample {key} are not consecutive")
+                    seen.add(key)
+                    cur, members = key, []
+                if m.offset_data + m.size > end:
+                    raise SamplingError(f"{path}: truncated tar shard (member {m.name} ends past the file)")
+                members.append((suffix, m.offset_data, m.size))
+            tail = tf.fileobj
+            tail.seek(tf.offset)
+            if tail.read(end - tf.offset).strip(b"\0"):   # past the last member: end-of-archive zero blocks only
+                raise SamplingError(f"{path}: truncated tar shard (a member header is cut off)")
+    except (tarfile.TarError, OSError, EOFError) as e:
+        raise SamplingError(f"{path}: not a readable tar shard ({e})") from None
+    if cur is not None:
+        out.append(Entry(path, cur, tuple(members)))
+    return out
+
+
+def read_entry(e: Entry) -> dict:
+    """A sample's raw members {'__key__', '__shard__', suffix -> bytes}, each read at its offset."""
+    raw = {"__key__": e.key, "__shard__": e.shard}
+    try:
+        fd = os.open(e.shard, os.O_RDONLY)
+        try:
+            for suffix, offset, size in e.members:
+                data = os.pread(fd, size, offset)
+                if len(data) != size:
+                    raise SamplingError(f"{e.shard}: sample {e.key}: member {suffix} truncated "
+                                        f"({len(data)} of {size} bytes)")
+                raw[suffix] = data
+        finally:
+            os.close(fd)
+    except OSError as err:
+        raise SamplingError(f"{e.shard}: cannot read sample {e.key} ({err.strerror or err})") from None
+    return raw
+
+
+# ----------------------------------------------------------------------------------------- sources and mix
+_NAMED = re.compile(r"^([A-Za-z][A-Za-z0-9_-]*)=(.+)$")
+
+
+def parse_sources(spec) -> dict[str, list[str]]:
+    """Training sources {name: location list}: ``'camera=DIR,real=DIR'`` (or a dict), else anything
+    ``data.list_shards`` accepts as the one source ``'all'``. Locations are not resolved here."""
+    if isinstance(spec, dict):
+        return {str(k): ([str(v)] if isinstance(v, (str, os.PathLike)) else [str(x) for x in v])
+                for k, v in spec.items()}
+    items = [s for s in str(spec).split(",") if s] if isinstance(spec, (str, os.PathLike)) else [str(s) for s in spec]
+    named = [_NAMED.match(i) for i in items]
+    if not any(named):
+        return {"all": items}
+    if not all(named):
+        raise SamplingError(f"--shards {spec}: name every location (NAME=DIR,...) or none")
+    out: dict[str, list[str]] = {}
+    for m in named:
+        out.setdefault(m.group(1), []).append(m.group(2))
+    return out
+
+
+def parse_mix(spec, names: Iterable[str]) -> dict[str, float] | None:
+    """``'camera:3,real:1'`` (or a dict) -> {source: weight > 0} covering exactly the named sources; None -> None."""
+    if spec is None:
+        return None
+    names = list(names)
+    if isinstance(spec, dict):
+        pairs = list(spec.items())
+    else:
+        pairs = []
+        for item in (s.strip() for s in str(spec).split(",") if s.strip()):
+            name, sep, w = item.partition(":")
+            if not sep:
+                raise SamplingError(f"--mix {spec}: expected NAME:WEIGHT items, got {item!r}")
+            pairs.append((name.strip(), w.strip()))
+    out = {}
+    for name, w in pairs:
+        try:
+            w = float(w)
+        except ValueError:
+            raise SamplingError(f"--mix {spec}: weight of {name} is not a number ({w!r})") from None
+        if not (np.isfinite(w) and w > 0):
+            raise SamplingError(f"--mix {spec}: weight of {name} must be > 0")
+        out[str(name)] = w
+    if sorted(out) != sorted(names):
+        raise SamplingError(f"--mix {spec}: names {sorted(out)} differ from the --shards sources {sorted(names)}")
+    return out
+
+
+def allot(n: int, weights: list[float]) -> list[int]:
+    """n split in proportion to weights, by largest remainder (ties to the first); sums to n."""
+    w = np.asarray(weights, dtype=np.float64)
+    exact = n * w / w.sum()
+    got = np.floor(exact).astype(np.int64)
+    rest = n - int(got.sum())
+    order = sorted(range(len(w)), key=lambda i: (-(exact[i] - got[i]), i))
+    for i in order[:rest]:
+        got[i] += 1
+    return [int(v) for v in got]
+
+
+def group_images(entries: list[Entry], per_image: bool) -> list[list[Entry]]:
+    """Entries (in shard and tar order) -> images, each the list of its instances (key order); with
+    ``per_image`` False every entry is its own image."""
+    if not per_image:
+        return [[e] for e in entries]
+    groups: dict[str, list[Entry]] = {}
+    for e in entries:
+        groups.setdefault(e.image, []).append(e)
+    return [sorted(g, key=lambda e: e.key) for g in groups.values()]
+
+
+# ----------------------------------------------------------------------------------------- epochs
+class EpochPlan:
+    """The draws (Entry per position) of every epoch; see the module docstring.
+
+    sources : {name: entries} in shard and tar order; seed : base seed; mix : {name: weight} or None
+    epoch_images : images per epoch (None: every image of every source once); train : False gives every
+    instance once in order (no mix, no shuffle, per_image off)
+    """
+
+    def __init__(self, sources: dict[str, list[Entry]], seed: int = 0, mix: dict[str, float] | None = None,
+                 epoch_images: int | None = None, per_image: bool = True, train: bool = True):
+        self.names = list(sources)
+        self.train = bool(train)
+        self.seed = int(seed)
+        self.images = [group_images(sources[n], per_image and self.train) for n in self.names]
+        empty = [n for n, im in zip(self.names, self.images) if not im]
+        if empty:
+            raise SamplingError(f"source {empty[0]}: no samples in its shards")
+        sizes = [len(im) for im in self.images]
+        if not self.train:
+            self.counts = sizes
+        else:
+            weights = [float(mix[n]) for n in self.names] if mix else [float(s) for s in sizes]
+            total = int(epoch_images) if epoch_images else sum(sizes)
+            if total < 1:
+                raise SamplingError(f"epoch of {total} images")
+            self.counts = allot(total, weights)
+        self._epoch: int | None = None
+        self._draws: list[Entry] = []
+
+    def __len__(self) -> int:
+        return sum(self.counts)
+
+    def _stream(self, k: int, start: int, n: int) -> np.ndarray:
+        """Image indices at positions [start, start + n) of source k's endless permutation stream."""
+        m = len(self.images[k])
+        pos = np.arange(start, start + n, dtype=np.int64)
+        out = np.empty(n, dtype=np.int64)
+        for c in np.unique(pos // m):
+            sel = pos // m == c
+            perm = np.random.default_rng([self.seed, k, int(c)]).permutation(m)
+            out[sel] = perm[pos[sel] % m]
+        return out
+
+    def draws(self, epoch: int) -> list[Entry]:
+        """The epoch's Entry per draw position (cached for the last epoch asked)."""
+        if epoch == self._epoch:
+            return self._draws
+        if not self.train:
+            draws = [g[0] for im in self.images for g in im]
+        else:
+            picks = [(k, int(i)) for k, n in enumerate(self.counts) for i in self._stream(k, epoch * n, n)]
+            order = np.random.default_rng([self.seed, int(epoch), 0x5EED]).permutation(len(picks))
+            draws = []
+            for pos, j in enumerate(order):
+                k, i = picks[j]
+                image = self.images[k][i]
+                pick = 0 if len(image) == 1 else int(
+                    np.random.default_rng([self.seed, int(epoch), pos, 1]).integers(len(image)))
+                draws.append(image[pick])
+        self._epoch, self._draws = epoch, draws
+        return draws
+
+
+def unit_positions(n: int, batch_size: int, unit: int, units: int, skip_batches: int = 0,
+                   drop_last: bool = True) -> list[int]:
+    """Draw positions reader ``unit`` yields: batches b = skip + unit, skip + unit + units, ... of
+    ``batch_size`` draws (out of n; a last partial batch only if not drop_last)."""
+    nb = n // batch_size if drop_last else -(-n // batch_size)
+    out: list[int] = []
+    for b in range(skip_batches + unit, nb, units):
+        out += range(b * batch_size, min(n, (b + 1) * batch_size))
+    return out
