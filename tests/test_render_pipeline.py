@@ -210,9 +210,8 @@ def test_export_givepose_pngs(data, tmp_path):
 
     root, frames = data
     w = Worker("raycast", MapParams(map_size=16), root / "PRIORS")
-    written, skipped = export_givepose(frames[:1], root, w, tmp_path / "gp", ("ivfc", "nocs", "ball"),
-                                       progress=False)
-    assert not skipped and len(written) == 3 * len(frames[0].instances)
+    written = export_givepose(frames[:1], root, w, tmp_path / "gp", ("ivfc", "nocs", "ball"), progress=False)
+    assert len(written) == 3 * len(frames[0].instances)
     f, inst = frames[0], frames[0].instances[0]
     p = export_png_path(tmp_path / "gp", f, root, inst.index, "ivfc")
     assert p == tmp_path / "gp" / "IVFC" / "scene_1" / f"{f.frame.split('/')[-1]}_coor_{inst.index}.png"

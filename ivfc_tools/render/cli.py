@@ -10,13 +10,14 @@ from .. import conventions as cv
 from .backends import BACKENDS
 
 
-def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1):
+def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1, labels_in_mug_frame: bool = False):
     """(frames, reader skips) of a split, read by ``workers`` processes; ClickException with the reader's
     one-line message on failure."""
     from ..datasets import DatasetError, open_dataset
 
     try:
-        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
+        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta,
+                          labels_in_mug_frame=labels_in_mug_frame)
         frames = list(ds.frames(progress=True, workers=workers))
     except DatasetError as e:
         raise click.ClickException(str(e)) from None
@@ -31,6 +32,9 @@ _dataset_opts = [
     click.option("--cache-dir", type=click.Path(file_okay=False), default=None, help="derived labels cache"),
     click.option("--mug-meta", type=click.Path(exists=True, dir_okay=False), default=None,
                  help="SPD mug_meta.pkl: mugs in SPD's re-centred frame"),
+    click.option("--labels-in-mug-frame", is_flag=True,
+                 help="label pkls without a mug_meta_applied key hold mug poses already in the mug_meta frame "
+                      "(SPD's released _label.pkl files); needs --mug-meta"),
 ]
 
 
@@ -58,8 +62,8 @@ def _with(opts):
 @click.option("--num-shards", type=click.IntRange(1), default=1, show_default=True, help="partitions (array jobs)")
 @click.option("--shard-index", type=click.IntRange(0), default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="re-render only missing/incomplete shards")
-def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, workers, map_size, rgb_size, pad,
-           ball_radius, half, shard_size, num_shards, shard_index, resume):
+def render(dataset, root, split, priors, cache_dir, mug_meta, labels_in_mug_frame, out, backend, workers, map_size,
+           rgb_size, pad, ball_radius, half, shard_size, num_shards, shard_index, resume):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
     from .maps import MapParams
     from .pipeline import RenderConfig, RenderError, prestart, run_render
@@ -68,7 +72,7 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
         raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
     prestart(backend, workers)  # the workers' imports overlap the reading of the split
     loaders = workers if backend == "raycast" else 1  # (GL runs spawn their workers later, fresh)
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, loaders)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, loaders, labels_in_mug_frame)
     cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
                        backend=backend, workers=workers,
                        params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
@@ -125,9 +129,10 @@ def preview(path, out, n):
 @click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
               help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
 @click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
-def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, backend, ball_radius):
+def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, labels_in_mug_frame, out, maps, backend,
+           ball_radius):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
-    from .export import MAP_DIRS, export_givepose
+    from .export import MAP_DIRS, ExportError, export_givepose
     from .maps import MapParams
     from .pipeline import RenderError, Worker, load_consensus
 
@@ -136,15 +141,14 @@ def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, ba
     if bad or not wanted:
         raise click.BadParameter(f"unknown map(s) {', '.join(bad) or '(none)'}; use ivfc,nocs,ball",
                                  param_hint="--maps")
-    frames, _ = _open_frames(dataset, root, split, cache_dir, mug_meta)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta,
+                                        labels_in_mug_frame=labels_in_mug_frame)
     try:
         for c in sorted({i.category for f in frames for i in f.instances}):
             load_consensus(Path(priors), c)
         w = Worker(backend, MapParams(map_size=16), Path(priors))
-        written, skipped = export_givepose(frames, root, w, out, wanted, ball_radius)
+        written = export_givepose(frames, root, w, out, wanted, ball_radius, reader_skipped=reader_skips)
         w.close()
-    except (RenderError, OSError) as e:
+    except (RenderError, ExportError, OSError) as e:
         raise click.ClickException(str(e)) from None
-    for key, reason in skipped:
-        click.echo(f"skipped {key}: {reason}", err=True)
-    click.echo(f"{len(written)} PNGs under {out}; {len(skipped)} skipped")
+    click.echo(f"{len(written)} PNGs under {out}")
