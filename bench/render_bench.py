@@ -1,5 +1,5 @@
 """ivfc render throughput: instances/s with a per-stage breakdown (read, render, encode, write), side by side for
-each --workers value, on ivfc synth data at the render defaults (map 128, rgb 256, pad 2, float32, ZIP).
+each --workers value, on ivfc synth data at the render defaults (map 128, rgb 576, pad 2.5, float32, ZIP).
 
     .venv/bin/python bench/render_bench.py [--data DIR] [--priors DIR] [--dataset real275|camera25]
                                            [--instances 3000] [--workers 1,2]

@@ -127,7 +127,7 @@ def test_crop_camera_and_sample_json(scenes, egl_samples):
     meta = smp.meta
     x1, y1, x2, y2 = inst.bbox_xyxy
     bx = meta.crop.box_xyxy
-    side = 2.0 * max(x2 - x1, y2 - y1)
+    side = PARAMS.pad * max(x2 - x1, y2 - y1)
     assert np.allclose([bx[2] - bx[0], bx[3] - bx[1]], side)
     assert np.allclose([(bx[0] + bx[2]) / 2, (bx[1] + bx[3]) / 2], [(x1 + x2) / 2, (y1 + y2) / 2])
     sc = PARAMS.map_size / side

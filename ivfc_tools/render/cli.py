@@ -54,8 +54,10 @@ def _with(opts):
               help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True)
 @click.option("--map-size", type=click.IntRange(8), default=128, show_default=True)
-@click.option("--rgb-size", type=click.IntRange(8), default=256, show_default=True)
-@click.option("--pad", type=click.FloatRange(min=0.1), default=2.0, show_default=True)
+@click.option("--rgb-size", type=click.IntRange(8), default=576, show_default=True,
+              help="side of the stored RGB crop; 576 at --pad 2.5 is never upsampled to a 256 px DZI input")
+@click.option("--pad", type=click.FloatRange(min=0.1), default=2.5, show_default=True,
+              help="stored crop side / max(bbox w, h); >= 2.375 holds every DZI crop (scale 1.25, shift 0.25)")
 @click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
 @click.option("--half", is_flag=True, help="store coordinate channels as half floats")
 @click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True)

@@ -3,7 +3,10 @@
 All maps are rendered directly at map resolution through the crop camera K_map (crop.CropBox.K), amodal (the
 object alone): NOCS = instance model, IVFC = category consensus mesh, both from a backend (backends.py);
 Ball = analytic ray-sphere intersection with the sphere |p| = ball_radius in NOCS space. ``mask.visible`` is
-the dataset's instance mask resampled (nearest, pixel centres) to the crop grid.
+the dataset's instance mask resampled (nearest, pixel centres) to the crop grid. Model points: N_POINTS points
+on the instance mesh's surface (area-weighted, a fixed seed, so the same mesh always gives the same points), in
+the frame of the pose, stored as the ``points.npy`` member (GIVEPose's point-matching loss and size target use
+such a 1024-point model set, ``obj_models/*.pkl``).
 """
 from __future__ import annotations
 
@@ -18,13 +21,26 @@ from ..shards.sample import CropMeta, Sample, SampleMeta
 from .rays import PosedRays
 
 
+N_POINTS = 1024
+"""Model points per sample (GIVEPose / SPD: 1024)."""
+
+
+def model_surface_points(mesh, n: int = N_POINTS) -> np.ndarray:
+    """(n, 3) float32 points on a mesh's surface (its frame), area-weighted with a fixed seed (deterministic)."""
+    from ..meshio import sample_surface
+
+    return sample_surface(mesh, n, np.random.default_rng(0)).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class MapParams:
-    """Render parameters of every sample (the CLI defaults)."""
+    """Render parameters of every sample (the CLI defaults). pad 2.5 holds every train-time DZI crop (at most
+    2 x (0.25 + 1.875 / 2) = 2.375 x max(w, h) wide about the bbox centre); rgb_size 576 >= 256 x 2.5 / 1.125
+    keeps the stored RGB at least as dense as a 256 px input of the smallest DZI crop (1.125 x max(w, h))."""
 
     map_size: int = 128
-    rgb_size: int = 256
-    pad: float = 2.0
+    rgb_size: int = 576
+    pad: float = 2.5
     ball_radius: float = 0.5
     half: bool = False
 
@@ -62,7 +78,8 @@ def sample_meta(frame: Frame, inst: Instance, box: CropBox, params: MapParams, h
 
 
 def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, ids: np.ndarray,
-                    params: MapParams, model_key: str | None, consensus_key: str) -> Sample:
+                    params: MapParams, model_key: str | None, consensus_key: str,
+                    points: np.ndarray | None = None) -> Sample:
     """Render one instance.
 
     backend   : a backends.py backend sized (map_size, map_size) holding ``model_key`` and ``consensus_key``
@@ -70,6 +87,8 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, id
     ids       : (H, W) int, the frame's instance-id mask (datasets.io.read_mask); the instance is where == instance_id
     model_key : cached instance model, or None (no model, e.g. Wild6D): zero NOCS channels, mask.nocs 0,
                 depth.Z 0, ``has_nocs: false``
+    points    : the instance model's :func:`model_surface_points` (computed once per cached mesh), stored in
+                the sample; None stores none
     """
     box = crop_box(inst.bbox_xyxy, params.pad)
     n = params.map_size
@@ -94,4 +113,5 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, id
     ch[cv.DEPTH_CHANNEL] = depth
     rgb = crop_bilinear(color, box, params.rgb_size)
     visib = float((vis & m_nocs).sum() / m_nocs.sum()) if model_key is not None and m_nocs.any() else None
-    return Sample(sample_meta(frame, inst, box, params, model_key is not None, visib), ch, rgb)
+    return Sample(sample_meta(frame, inst, box, params, model_key is not None, visib), ch, rgb,
+                  None if points is None or model_key is None else np.asarray(points, np.float32))
