@@ -4,7 +4,6 @@ import copy
 
 import numpy as np
 import pytest
-import trimesh
 from PIL import Image
 
 from ivfc_tools.datasets.base import Skip

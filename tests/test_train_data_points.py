@@ -2,6 +2,7 @@
 points and size target."""
 import numpy as np
 import pytest
+import trimesh
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.render.maps import MapParams, model_surface_points, render_instance
@@ -26,7 +27,7 @@ def test_points_stored_decoded_and_used(tmp_path):
     np.testing.assert_array_equal(pts, model_surface_points(mesh))          # deterministic
     assert pts.shape == (1024, 3) and pts.dtype == np.float32
     # on the surface: every point lies on one of the mesh's faces
-    _, dist, _ = __import__("trimesh").proximity.closest_point(mesh, pts.astype(np.float64))
+    _, dist, _ = trimesh.proximity.closest_point(mesh, pts.astype(np.float64))
     assert dist.max() < 1e-6
     color, ids = read_frame_images(f)
     smp = render_instance(w.backend, f, inst, color, ids, params, mk, ck, points=pts)
