@@ -18,7 +18,7 @@ from ..procpool import OrderedWorkers
 from ..shards.writer import encode_sample
 from .backends import make_backend
 from .crop import single_threaded
-from .maps import MapParams, render_instance
+from .maps import MapParams, model_surface_points, render_instance
 from .timing import NO_CLOCK, StageClock
 
 
@@ -47,6 +47,7 @@ class Worker:
         self.consensus = consensus or {}
         self.backend = make_backend(backend, params.map_size, params.map_size, threads)
         self.bad: dict[str, str] = {}
+        self.points: dict[str, np.ndarray] = {}  # model key -> (1024, 3) float32 surface points, model frame
 
     def _mesh(self, key: str, load) -> tuple[str | None, str | None]:
         """(cache key, None) if the mesh is (now) cached; (None, reason) if it cannot be loaded."""
@@ -70,6 +71,7 @@ class Worker:
             m = load_nocs_mesh(inst.model_path, inst.model_kind)
             if shift is not None:  # mug_meta: new model = scale * (old + shift), as the reader's pose expects
                 m.vertices = float(inst.mug_scale) * (m.vertices + shift)
+            self.points[key] = model_surface_points(m)
             return m
 
         return self._mesh(key, load)
@@ -103,7 +105,8 @@ class Worker:
             if reason is None:
                 clock.start("render")
                 try:
-                    sample = render_instance(self.backend, frame, inst, color, ids, self.params, mkey, ckey)
+                    sample = render_instance(self.backend, frame, inst, color, ids, self.params, mkey, ckey,
+                                             points=self.points.get(mkey))
                 except ValueError as e:  # e.g. an empty bbox
                     reason = f"{frame.frame} #{inst.index}: {e}"
                 finally:
