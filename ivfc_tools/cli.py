@@ -12,6 +12,7 @@ import click
 
 from . import __version__
 from .errors import IvfcError, one_line
+from .extras import MissingExtra, install_hint, missing_extra, missing_message
 
 # command name -> (module, attribute), in pipeline order.
 _COMMANDS = {
@@ -39,7 +40,12 @@ class _LazyGroup(click.Group):
         if name not in _COMMANDS:
             return None
         module, attr = _COMMANDS[name]
-        return getattr(importlib.import_module(module), attr)
+        try:
+            return getattr(importlib.import_module(module), attr)
+        except ModuleNotFoundError as e:
+            if missing_extra(e) is None:
+                raise
+            return _unavailable(name, e.name.split(".")[0])
 
     def invoke(self, ctx):
         """Run the subcommand; any :class:`IvfcError` becomes a one-line message and exit status 1."""
@@ -47,6 +53,18 @@ class _LazyGroup(click.Group):
             return super().invoke(ctx)
         except IvfcError as e:
             raise click.ClickException(one_line(e)) from None
+
+
+def _unavailable(name: str, module: str) -> click.Command:
+    """Stand-in for a command whose optional dependency ``module`` is missing: listed, helped, fails in one line."""
+    message = missing_message(module, f"ivfc {name}")
+
+    def fail(args) -> None:
+        raise MissingExtra(message)
+
+    return click.Command(name, callback=fail, help=message, short_help=f"(not installed: {install_hint(module)})",
+                         params=[click.Argument(["args"], nargs=-1, type=click.UNPROCESSED)],
+                         context_settings={"ignore_unknown_options": True})
 
 
 @click.group(cls=_LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})

@@ -18,6 +18,7 @@ from pathlib import Path
 import click
 
 from .data import SPD_MEAN_POINTS
+from .extras import ensure
 
 DEMO_MAP_SIZE = 64
 """The demo renders 64x64 maps and 128x128 RGB crops (the render defaults are 128 / 256): the cpu-small network
@@ -105,6 +106,8 @@ def demo(out: Path, scale: str, seed: int, iters: int | None, fresh: bool) -> No
     """Run the whole pipeline on synthetic data: synth -> build-prior -> render -> train -> eval.
 
     Re-running continues where an interrupted demo stopped."""
+    for module in ("pyrender", "torch"):  # synth renders with GL, train needs torch: checked before any step
+        ensure(module, "ivfc demo")
     out = out.absolute()
     if fresh and out.exists():
         shutil.rmtree(out)

@@ -10,6 +10,8 @@ import types
 
 import numpy as np
 
+from ..extras import require
+
 _PLATFORM: str | None = None
 
 
@@ -52,9 +54,7 @@ def pyrender_module(prefer: str | None = None):
     choose_platform(prefer)
     if not hasattr(np, "infty"):
         np.infty = np.inf  # pyrender 0.1.45 uses np.infty (removed in numpy 2)
-    import pyrender
-
-    return pyrender
+    return require("pyrender", "GL rendering (EGL / OSMesa)")
 
 
 def set_msaa(offscreen_renderer, samples: int) -> None:

@@ -24,6 +24,7 @@ import trimesh
 from tqdm import tqdm
 
 from ..errors import IvfcError
+from ..extras import available, ensure
 from ..conventions import CATEGORIES
 from ..meshio import farthest_point_sampling, file_sha256
 from . import chamfer, consensus, loading, report
@@ -136,7 +137,8 @@ def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: di
     rep = {"category": category, **info, "consensus": cinfo,
            **report.mesh_report(mesh, prior, clouds if clouds is not None and len(clouds) else None, seed=seed)}
     (tmp / "report.json").write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
-    report.save_preview(tmp / "preview.png", mesh, prior, title=f"{category}: {info.get('method', '')}")
+    if available("matplotlib"):  # preview.png is the one output that needs matplotlib (pip install 'ivfc[plots]')
+        report.save_preview(tmp / "preview.png", mesh, prior, title=f"{category}: {info.get('method', '')}")
     _swap_in(tmp, out / category)
     return rep
 
@@ -160,6 +162,10 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         raise BuildError("--spd-file is required for --method import-spd")
     if method != "import-spd" and mug_frame == "spd":
         raise BuildError("--mug-frame spd applies to --method import-spd only (other priors are built in NOCS)")
+    if method != "import-spd":
+        ensure("torch", f"--method {method}")
+    if recon == "pymeshlab":
+        ensure("pymeshlab", "--recon pymeshlab")
     epochs = DEFAULT_EPOCHS.get(method, 0) if epochs is None else int(epochs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -244,7 +250,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                            "watertight": reports[c]["watertight"], "manifold": reports[c]["manifold"],
                            "files": {f: file_sha256(out / c / f) for f in
                                      ("prior_points.npy", "consensus.ply", "consensus.obj", "report.json",
-                                      "preview.png")}} for c in reports},
+                                      "preview.png") if (out / c / f).is_file()}} for c in reports},
         "categories_without_prior": missing,
         **extra,
     }

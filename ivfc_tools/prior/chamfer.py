@@ -5,7 +5,6 @@ All point sets are NOCS-frame (n, 3) float arrays; distances are in NOCS units.
 from __future__ import annotations
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
 
 
@@ -25,6 +24,7 @@ def mean_chamfer(prior: np.ndarray, clouds) -> float:
 
 def chamfer_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """SPD training loss: batch mean of mean squared NN distance both ways. pred (B, n, 3), target (B, m, 3)."""
+    import torch
     with torch.no_grad():  # nearest neighbours only; the loss (and its gradient) is recomputed exactly below
         d2 = (pred.pow(2).sum(-1, keepdim=True) + target.pow(2).sum(-1).unsqueeze(1)
               - 2 * torch.bmm(pred, target.transpose(1, 2)))
@@ -42,6 +42,8 @@ def chamfer_mean_prior(clouds: np.ndarray, n_points: int = 1024, iters: int = 30
     clouds : (m, k, 3) NOCS point clouds of one category. Initialized by farthest-point sampling of the
     pooled clouds, then optimized with Adam on the full batch (deterministic on CPU).
     """
+    import torch
+
     from ..meshio import farthest_point_sampling
 
     clouds = np.asarray(clouds, dtype=np.float64)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import click
 
 from ..conventions import CATEGORIES
+from ..extras import available, install_hint
 from ..meshio import MeshError
 
 
@@ -60,5 +61,7 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
     for c, r in manifest["categories"].items():
         click.echo(f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
                    f"watertight={r['watertight']} manifold={r['manifold']}")
+    if not available("matplotlib"):
+        click.echo(f"preview.png not written (needs matplotlib): {install_hint('matplotlib')}", err=True)
     if manifest["categories_without_prior"]:
         click.echo(f"no usable meshes: {', '.join(manifest['categories_without_prior'])}", err=True)

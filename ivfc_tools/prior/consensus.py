@@ -11,6 +11,8 @@ import numpy as np
 import open3d as o3d
 import trimesh
 
+from ..extras import require
+
 RECONSTRUCTORS = ("open3d", "pymeshlab")
 CLOSING_RADII = (0.03, 0.025, 0.02)
 """Closing radii tried in order (largest = smoothest) until the mesh is watertight, manifold and within
@@ -39,7 +41,7 @@ def poisson_open3d(points, normals, depth: int = 8, scale: float = 2.0, point_we
 
 def poisson_pymeshlab(points, normals, depth: int = 8, scale: float = 2.0, point_weight: float = 4.0):
     """pymeshlab screened Poisson (threads=1). Returns (vertices, faces, density) (density from vertex quality)."""
-    import pymeshlab
+    pymeshlab = require("pymeshlab", "--recon pymeshlab")
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(points, dtype=np.float64),

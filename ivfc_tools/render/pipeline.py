@@ -381,7 +381,8 @@ def _versions() -> dict:
     import importlib.metadata as md
 
     out = {}
-    for p in ("ivfc", "numpy", "OpenEXR", "pyrender", "PyOpenGL", "open3d", "trimesh", "Pillow", "webdataset"):
+    for p in ("ivfc", "numpy", "OpenEXR", "pyrender", "pyrender2", "PyOpenGL", "open3d", "open3d-cpu", "trimesh",
+              "Pillow", "webdataset"):
         try:
             out[p] = md.version(p)
         except md.PackageNotFoundError:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import conventions as cv
+from ..extras import require
 from ..shards.exr import read_exr
 from ..shards.tars import decode_members, read_shard
 
@@ -44,8 +45,7 @@ def mask_image(ch: dict) -> np.ndarray:
 
 def contact_sheet(path, out, n: int = 16) -> int:
     """Write the sheet PNG to ``out``; returns the number of rows."""
-    import matplotlib
-
+    matplotlib = require("matplotlib", "ivfc preview")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
