@@ -25,6 +25,7 @@ def mean_chamfer(prior: np.ndarray, clouds) -> float:
 def chamfer_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """SPD training loss: batch mean of mean squared NN distance both ways. pred (B, n, 3), target (B, m, 3)."""
     import torch
+
     with torch.no_grad():  # nearest neighbours only; the loss (and its gradient) is recomputed exactly below
         d2 = (pred.pow(2).sum(-1, keepdim=True) + target.pow(2).sum(-1).unsqueeze(1)
               - 2 * torch.bmm(pred, target.transpose(1, 2)))

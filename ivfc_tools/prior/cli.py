@@ -45,7 +45,7 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
     """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
-    OUT/manifest.json. Unusable meshes are skipped and listed in report.json.
+    OUT/manifest.json (preview.png needs matplotlib). Unusable meshes are skipped and listed in report.json.
     """
     from .build import BuildError, build_priors
 
