@@ -5,6 +5,7 @@ import click
 
 from ..cliutil import Command, comma_list_option
 from ..conventions import CATEGORIES
+from ..extras import available, install_hint
 
 
 @click.command("build-prior", cls=Command)
@@ -45,7 +46,7 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
     """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
-    OUT/manifest.json. Unusable meshes are skipped and listed in report.json.
+    OUT/manifest.json (preview.png needs matplotlib). Unusable meshes are skipped and listed in report.json.
     """
     from .build import build_priors
 
@@ -60,5 +61,7 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
     for c, r in manifest["categories"].items():
         click.echo(f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
                    f"watertight={r['watertight']} manifold={r['manifold']}")
+    if not available("matplotlib"):
+        click.echo(f"preview.png not written (needs matplotlib): {install_hint('matplotlib')}", err=True)
     if manifest["categories_without_prior"]:
         click.echo(f"no usable meshes: {', '.join(manifest['categories_without_prior'])}", err=True)

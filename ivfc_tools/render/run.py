@@ -29,7 +29,8 @@ from .plan import (ShardPlan, check_params, finished, new_state, plan_items, pla
 from .timing import NO_CLOCK
 from .worker import Worker, prestart, start_workers
 
-VERSIONED = ("ivfc", "numpy", "OpenEXR", "pyrender", "PyOpenGL", "open3d", "trimesh", "Pillow", "webdataset")
+VERSIONED = ("ivfc", "numpy", "OpenEXR", "pyrender", "pyrender2", "PyOpenGL", "open3d", "open3d-cpu", "trimesh",
+             "Pillow", "webdataset")
 """Packages whose versions the manifest records (with the deflate implementation)."""
 
 
