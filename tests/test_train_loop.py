@@ -1,5 +1,7 @@
 """Training loop, exact resume, evaluation to NOCS results pkls, CLI; small oracle/pose heads to stay fast."""
+import copy
 import json
+import math
 import pickle
 
 import numpy as np
@@ -11,6 +13,7 @@ from ivfc_tools import conventions as cv
 from ivfc_tools.train import trainer as T
 from ivfc_tools.train.evaluate import evaluate_checkpoint, results_per_frame
 from ivfc_tools.train.metrics import evaluate
+from ivfc_tools.train.optim import Ranger, centralize
 from ivfc_tools.train.results import load_results_dir
 from test_train_data_shards import write_shards
 
@@ -31,18 +34,62 @@ def _cfg(train_shards, out, **kw):
     return T.TrainConfig(**{**base, **kw})
 
 
-def test_lookahead_and_schedule():
+def test_schedule():
     f = T.FlatCosine(total=100, warmup=10, anneal_from=0.72)
     assert f(0) == pytest.approx(0.001) and f(10) == 1.0 and f(72) == 1.0
     assert f(86) == pytest.approx(0.5, abs=0.01) and f(100) == pytest.approx(0.0, abs=1e-9)
-    # lookahead with plain SGD: after k steps the weights are slow + alpha (fast - slow)
-    w = torch.nn.Parameter(torch.zeros(1))
-    opt = T.Lookahead(torch.optim.SGD([w], lr=1.0), k=2, alpha=0.5)
-    for _ in range(2):
+
+
+def test_ranger_first_step_centralises_the_gradient():
+    """Step 1 of Ranger2020 (rho_1 = 1 <= 5: bias-corrected momentum SGD): update = -lr * GC(g).
+    A 2x2 weight's gradient [[1, 3], [2, 6]] loses its row means (2, 4) -> [[-1, 1], [-2, 2]]; a bias is not
+    centralised."""
+    w = torch.nn.Parameter(torch.zeros(2, 2))
+    b = torch.nn.Parameter(torch.zeros(2))
+    opt = Ranger([w, b], lr=0.1)
+    g = torch.tensor([[1.0, 3.0], [2.0, 6.0]])
+    (w * g).sum().add((b * torch.tensor([1.0, 3.0])).sum()).backward()
+    opt.step()
+    torch.testing.assert_close(w.detach(), torch.tensor([[0.1, -0.1], [0.2, -0.2]]))
+    torch.testing.assert_close(b.detach(), torch.tensor([-0.1, -0.3]))
+    assert centralize(g).sum(dim=1).abs().max() == 0 and torch.equal(centralize(g[0]), g[0])
+
+
+def test_ranger_radam_steps_and_lookahead_by_hand():
+    """Constant gradient g on a scalar: steps 1-5 (rho_t <= 5) move by exactly lr * g each (m_t = (1 - b1^t) g,
+    step 1 / (1 - b1^t)); step 6 is the rectified Adam step lr * r_6 * g / (|g| + eps / sqrt(1 - b2^6)); then
+    Lookahead (k 6, alpha 0.5) pulls the weights halfway back to their initial value."""
+    lr, g, b1, b2, eps = 0.01, 0.5, 0.95, 0.999, 1e-5
+    p = torch.nn.Parameter(torch.tensor([1.0], dtype=torch.float64))
+    opt = Ranger([p], lr=lr)
+    assert opt.defaults["betas"] == (b1, b2) and opt.defaults["eps"] == eps and opt.defaults["weight_decay"] == 0
+    seen = []
+    for _ in range(6):
         opt.zero_grad()
-        (-w.sum()).backward()        # gradient -1: each fast step adds 1
+        (p * g).sum().backward()
         opt.step()
-    assert float(w.detach()) == pytest.approx(1.0)   # fast reached 2, slow 0 -> 0 + 0.5 * 2
+        seen.append(float(p.detach()))
+    for t in range(5):
+        assert seen[t] == pytest.approx(1.0 - lr * g * (t + 1), rel=1e-12)
+    rho_inf = 2 / (1 - b2) - 1
+    rho5, rho = (rho_inf - 2 * t * b2 ** t / (1 - b2 ** t) for t in (5, 6))
+    assert rho5 <= 5 < rho                          # step 5 was not rectified, step 6 is
+    r = math.sqrt((1 - b2 ** 6) * (rho - 4) * (rho - 2) * rho_inf / ((rho_inf - 4) * (rho_inf - 2) * rho))
+    r /= 1 - b1 ** 6
+    m, v = (1 - b1 ** 6) * g, (1 - b2 ** 6) * g * g
+    fast = seen[4] - lr * r * m / (math.sqrt(v) + eps)
+    assert seen[5] == pytest.approx(1.0 + 0.5 * (fast - 1.0), rel=1e-12)
+    # the slow weights are optimizer state: a state_dict round trip continues identically
+    twin = torch.nn.Parameter(p.detach().clone())
+    opt2 = Ranger([twin], lr=lr)
+    opt2.load_state_dict(copy.deepcopy(opt.state_dict()))      # as through torch.save / torch.load
+    for q, o in ((p, opt), (twin, opt2)):
+        for _ in range(7):
+            o.zero_grad()
+            (q * q).sum().backward()
+            o.step()
+    assert torch.equal(p.detach(), twin.detach())
+    assert torch.equal(opt.state[p]["slow_buffer"], opt2.state[twin]["slow_buffer"])
 
 
 def test_train_resumes_exactly_and_loss_drops(data, tmp_path):
@@ -70,6 +117,27 @@ def test_train_resumes_exactly_and_loss_drops(data, tmp_path):
     assert log[-1]["trans"] < 0.8 * log[0]["trans"]
     cfg = json.loads((long / "config.json").read_text())
     assert cfg["iters_per_epoch"] == 2 and cfg["total_iters"] == 100 and cfg["model"]["oracle"] == "ivfc"
+
+
+def test_paper_preset_trains_one_iteration_on_cpu(data, tmp_path):
+    """--preset paper as it is (ConvNeXt-base, the official DCAE and heads at full width, Ranger2020 with weight
+    decay 0) for one iteration, at a 64 px input and batch 2 to stay fast on CPU."""
+    train_shards, _ = data
+    cfg = T.TrainConfig(shards=train_shards, out=str(tmp_path / "paper"), preset="paper", iters=1, batch_size=2,
+                        workers=0, threads=1, model_overrides={"input_size": 64})
+    run = T.train(cfg, progress=False)
+    ck = T.load_checkpoint(run)
+    assert ck["done"] and ck["iteration"] == 1
+    m, t = ck["config"]["model"], ck["config"]["train"]
+    assert m["backbone"] == "convnext-base" and tuple(m["enc_channels"]) == (256, 256, 256) and m["map_size"] == 64
+    assert t["weight_decay"] == 0.0 and t["lr"] == 1e-3
+    group = ck["optimizer"]["param_groups"][0]
+    assert group["betas"] == (0.95, 0.999) and group["eps"] == 1e-5 and group["k"] == 6 and group["alpha"] == 0.5
+    state = ck["optimizer"]["state"]
+    assert len(state) == sum(1 for p in T.build_model(T.ModelConfig.from_dict(m), 0).parameters())
+    assert all(s["step"] == 1 and "slow_buffer" in s for s in state.values())
+    (rec,) = T.read_log(run)
+    assert math.isfinite(rec["total"]) and rec["total"] > 0
 
 
 def test_eval_writes_valid_pkls_the_metrics_accept(data, tmp_path):

@@ -1,4 +1,5 @@
-"""GIVEPose model: output shapes for every variant / oracle, gradients, losses, pretrained-weight name mapping."""
+"""GIVEPose model: output shapes for every variant / oracle, gradients, losses, the official DCAE / heads and their
+init, Wild6D depth calibration, pretrained-weight name mapping."""
 import math
 
 import numpy as np
@@ -9,7 +10,8 @@ from ivfc_tools import conventions as C
 from ivfc_tools.train import geometry as G
 from ivfc_tools.train.backbones import ConvNeXt, ResNet, build_backbone, load_pretrained
 from ivfc_tools.train.losses import compute_losses, rotate_map
-from ivfc_tools.train.model import GIVEPose, ModelConfig, ORACLES, VARIANTS
+from ivfc_tools.train.model import (GIVEPose, MapEncoder, ModelConfig, ORACLES, PatchPnP, TopDownDecoder,
+                                    VARIANTS)
 
 torch.set_num_threads(1)
 
@@ -266,3 +268,123 @@ def test_backbone_shapes():
     for name, c in (("resnet-small", 256), ("convnext-tiny", 768)):
         m = build_backbone(name)
         assert m.C_out == c and m(torch.zeros(1, 3, 64, 64)).shape == (1, c, 2, 2)
+
+
+def _std_and_bias(layers):
+    w = torch.cat([m.weight.detach().reshape(-1) for m in layers])
+    b = [m.bias for m in layers if m.bias is not None]
+    return float(w.std()), max((float(x.detach().abs().max()) for x in b), default=0.0), w.numel()
+
+
+def test_dcae_is_the_official_map_encoder():
+    """Paper widths: three blocks [1x1 conv 3|256 -> 256, DCNv3(256, k3, stride 2, group 4), GN 32, ReLU],
+    64x64 -> 8x8; every conv / linear inside N(0, 1e-3) with zero biases (GIVEPose MAPEncoder's init)."""
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("paper")
+    assert cfg.enc_channels == (256, 256, 256) and cfg.dcn_group == 4
+    enc = MapEncoder(cfg.enc_channels, "dcn", cfg.dcn_group)
+    kinds = [type(m).__name__ for m in enc.body]
+    assert kinds == ["Conv2d", "DCNv3", "GroupNorm", "ReLU"] * 3
+    convs, dcns, gns = enc.body[0::4], enc.body[1::4], enc.body[2::4]
+    assert [(c.in_channels, c.out_channels, c.kernel_size, c.stride) for c in convs] == \
+        [(3, 256, (1, 1), (1, 1)), (256, 256, (1, 1), (1, 1)), (256, 256, (1, 1), (1, 1))]
+    for d in dcns:
+        assert (d.in_channels, d.out_channels, d.k, d.stride, d.group, d.offset_scale) == (256, 256, 3, 2, 4, 1.0)
+        assert d.dw_conv.stride == (2, 2) and d.dw_conv.groups == 256
+    assert all(g.num_groups == 32 and g.num_channels == 256 for g in gns)
+    x = torch.rand(2, 3, 64, 64) - 0.5
+    assert enc(x).shape == (2, 256, 8, 8)
+    lin = [m for m in enc.modules() if isinstance(m, (torch.nn.Linear, torch.nn.Conv2d))]
+    assert len(lin) == 3 * (1 + 1 + 4)       # per block: 1x1 conv, depthwise conv, input/offset/mask/output proj
+    for name in ("offset", "mask", "input_proj", "output_proj"):
+        std, bias, n = _std_and_bias([getattr(d, name) for d in dcns])
+        assert std == pytest.approx(1e-3, rel=3 / math.sqrt(n) + 0.01) and bias == 0.0, name
+    std, bias, n = _std_and_bias(list(convs) + [d.dw_conv for d in dcns])
+    assert std == pytest.approx(1e-3, rel=0.05) and bias == 0.0
+    # at init the offsets are ~0 (|offset| << 1 px) and the modulation is ~uniform over the 9 points
+    off, mask = dcns[0].offsets_and_mask(convs[0](x))
+    assert off.abs().max() < 1e-3 and (mask - 1 / 9).abs().max() < 1e-4
+    # C0 (cae): the same encoder with plain 3x3 stride-2 convs
+    cae = MapEncoder(cfg.enc_channels, "conv")
+    assert [type(m).__name__ for m in cae.body] == ["Conv2d", "GroupNorm", "ReLU"] * 3
+    assert cae(x).shape == (2, 256, 8, 8)
+
+
+def test_pose_head_has_its_own_z_branch_and_nocs_head_init():
+    torch.manual_seed(0)
+    head = PatchPnP(5, 64, 128, (1024, 256), 9.0)
+    assert [(m.in_features, m.out_features) for m in head.fc_z if isinstance(m, torch.nn.Linear)] == \
+        [(8192, 1024), (1024, 256), (256, 1)]
+    assert [(m.in_features, m.out_features) for m in head.fc_rt if isinstance(m, torch.nn.Linear)] == \
+        [(8192, 1024), (1024, 256)]
+    # z depends only on its own branch: changing the rot/xy branch leaves z unchanged and vice versa
+    x = torch.randn(2, 5, 64, 64)
+    r0, s0 = head(x)
+    with torch.no_grad():
+        head.fc_rt[0].weight.add_(0.1)
+    r1, s1 = head(x)
+    assert torch.equal(s0[:, 2], s1[:, 2]) and not torch.allclose(r0, r1)
+    with torch.no_grad():
+        head.fc_z[0].weight.add_(0.1)
+    r2, s2 = head(x)
+    assert torch.equal(r1, r2) and not torch.allclose(s1[:, 2], s2[:, 2])
+    # NOCS/IVFC decoder: bilinear x2 with align_corners=True; convs N(0, 1e-3), output conv N(0, 1e-2), zero biases
+    dec = TopDownDecoder(1024, 256, 8, 64)
+    ups = [m for m in dec.body if isinstance(m, torch.nn.Upsample)]
+    assert len(ups) == 2 and all(u.mode == "bilinear" and u.align_corners for u in ups)
+    body = [m for m in dec.body if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))]
+    std, bias, _ = _std_and_bias(body)
+    assert std == pytest.approx(1e-3, rel=0.02) and bias == 0.0
+    out_std, out_bias, _ = _std_and_bias([dec.out])
+    assert out_std == pytest.approx(1e-2, rel=0.2) and out_bias == 0.0
+    assert dec(torch.randn(1, 1024, 8, 8)).shape == (1, 3, 64, 64)
+
+
+def test_nocs_loss_ignores_occluded_pixels_and_is_per_sample():
+    """The amodal NOCS map is supervised only where the instance is visible; the coordinate loss of each sample
+    is normalised by its own mask, then averaged over the batch."""
+    b = make_batch(B=2, seed=5)
+    cfg = tiny_config()
+    M = b["nocs"].shape[-1]
+    visible = b["mask_nocs"].clone()
+    visible[..., : M // 2] = 0                       # the left half of each crop is occluded
+    b["mask_visible"] = visible
+    occluded = b["mask_nocs"] - visible
+    assert occluded.sum() > 50 and visible.sum() > 50
+
+    def nocs_loss(pred):
+        out = {"R": b["R"], "t_over_s": b["t_over_s"], "size": b["size"], "nocs": pred, "ivfc": b["ivfc"]}
+        return float(compute_losses(out, b, cfg)["nocs"])
+
+    assert nocs_loss(b["nocs"] + 0.3 * occluded) == pytest.approx(0.0, abs=1e-7)   # wrong where occluded: free
+    # wrong by 0.1 per channel where visible: 3 * (0.1 - 0.015) per visible pixel, in both samples
+    assert nocs_loss(b["nocs"] + 0.1 * visible) == pytest.approx(3 * 0.085, rel=1e-4)
+    # per-sample normalisation: only sample 0 wrong -> half of its per-pixel loss, whatever the mask sizes
+    err = torch.zeros_like(visible)
+    err[0] = visible[0]
+    assert visible[0].sum() != visible[1].sum()
+    assert nocs_loss(b["nocs"] + 0.1 * err) == pytest.approx(3 * 0.085 / 2, rel=1e-4)
+    # the IVFC loss keeps the IVFC map's own (amodal) coverage
+    out = {"R": b["R"], "t_over_s": b["t_over_s"], "size": b["size"], "nocs": b["nocs"],
+           "ivfc": b["ivfc"] + 0.1 * b["mask_ivfc"]}
+    assert float(compute_losses(out, b, cfg)["ivfc"]) == pytest.approx(3 * 0.085, rel=1e-4)
+
+
+def test_wild6d_depth_is_calibrated_by_fx_at_test_only():
+    torch.manual_seed(0)
+    model = GIVEPose(tiny_config())
+    b = make_batch(B=2, S=64, M=M_TINY)
+    b["K"] = b["K"].clone()
+    b["K"][1, 0, 0] = 472.5
+    b["dataset"] = ["real275", "wild6d"]
+    model.eval()
+    with torch.no_grad():
+        out = model(b)
+        ref = model(dict(b, dataset=["real275", "real275"]))
+    torch.testing.assert_close(out["t_over_s"][0], ref["t_over_s"][0], rtol=0, atol=0)
+    torch.testing.assert_close(out["t_over_s"][1], ref["t_over_s"][1] * (472.5 / 590.0))
+    torch.testing.assert_close(out["R"], ref["R"], rtol=0, atol=1e-6)   # allocentric -> egocentric: direction only
+    model.train()
+    out_train = model(b)
+    assert torch.allclose(out_train["t_over_s"][1],
+                          G.site_decode(out_train["site"], b["crop_center"], b["crop_size"], b["K"], M_TINY)[1])

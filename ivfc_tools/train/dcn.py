@@ -10,8 +10,11 @@ Semantics follow InternImage's ``DCNv3`` module and its PyTorch reference core o
 with p0 = the k x k window centre of output pixel (i, j) (stride s, padding (k-1)//2 * dilation) and p_k the regular
 k x k grid (dilation d). Offsets and mask are zero-initialised, so a fresh layer is input_proj -> uniform k x k
 average (zero padding) -> output_proj. Difference from InternImage: the depthwise conv uses the layer's stride so that
-offsets are predicted at the output resolution (InternImage only uses stride 1); this gives the stride-2 layers of
-GIVEPose's DCAE.
+offsets are predicted at the output resolution, one set per output pixel, which is what a strided DCNv3 means; this
+gives the stride-2 layers of GIVEPose's DCAE. InternImage's depthwise conv always has stride 1, and its CUDA op
+(used by GIVEPose ``network/dcnv3.py``) reads that input-resolution offset map at the output pixel's (i, j), i.e.
+the offsets of input pixel (i, j) instead of (2i, 2j) for stride 2: a bug we do not reproduce.
+The depthwise branch's LayerNorm has eps 1e-6 (InternImage's build_norm_layer).
 """
 from __future__ import annotations
 
@@ -79,7 +82,7 @@ class DCNv3(nn.Module):
         self.input_proj = nn.Linear(in_channels, in_channels)
         self.dw_conv = nn.Conv2d(in_channels, in_channels, kernel_size, stride=stride, padding=(kernel_size - 1) // 2,
                                  groups=in_channels)
-        self.dw_norm = nn.LayerNorm(in_channels)
+        self.dw_norm = nn.LayerNorm(in_channels, eps=1e-6)
         self.offset = nn.Linear(in_channels, group * P * 2)
         self.mask = nn.Linear(in_channels, group * P)
         self.output_proj = nn.Linear(in_channels, out_channels)

@@ -1,10 +1,12 @@
-"""GIVEPose network (REFERENCE §4) and its ablation variants (paper Tab. 5) / oracle pose heads (Fig. 4).
+"""GIVEPose network (GIVEPose ``network/PoseNet.py``) and its ablation variants (paper Tab. 5) / oracle pose heads
+(Fig. 4).
 
   rgb crop --backbone--> F (C_out, S/32, S/32)
   F --NOCS decoder--> NOCS map (3, M, M)                   M = map_size (paper 64, cpu-small 24)
-  NOCS map --DCAE (1x1 conv, 3 stride-2 DCNv3, GN+ReLU)--> E (enc[-1], M/8, M/8)   (NOCS map NOT detached)
+  NOCS map --DCAE (3 x [1x1 conv, stride-2 DCNv3, GN+ReLU])--> E (enc[-1], M/8, M/8)   (NOCS map NOT detached)
   [1x1(F) resized to M/8, E] --IVFC decoder--> IVFC map (3, M, M)
   [IVFC map, coord2d] --Patch-PnP--> rot6d (allocentric), (dx, dy), z   -> SITE -> t/s -> egocentric R
+                                     (Wild6D at test: t/s x fx/590, GIVEPose's focal-length calibration)
   F --global max-pool, conv1d, BN, ReLU, dropout--> size (3) + category mean size
 
 Variants: givepose (A0), no-nocs (B0, no NOCS loss), no-ivfc (B1, no IVFC loss), concat (B2, NOCS and IVFC decoded
@@ -23,11 +25,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .. import conventions as cv
 from . import geometry as G
 from .backbones import build_backbone
 from .dcn import DCNv3
 
-__all__ = ["ModelConfig", "PRESETS", "GIVEPose", "VARIANTS", "ORACLES", "count_parameters"]
+__all__ = ["ModelConfig", "PRESETS", "GIVEPose", "VARIANTS", "ORACLES", "count_parameters", "wild6d_depth_calibration"]
 
 VARIANTS = ("givepose", "no-nocs", "no-ivfc", "concat", "cae", "vit-ae", "ball")
 ORACLES = (None, "nocs", "ivfc", "ball")
@@ -44,7 +47,7 @@ class ModelConfig:
     oracle: str | None = None
     head_channels: int = 256              # NOCS / IVFC decoder width
     num_convs: int = 2                    # convs per decoder block
-    enc_channels: tuple = (128, 128, 256)  # DCAE widths after the 1x1 conv / each stride-2 layer
+    enc_channels: tuple = (256, 256, 256)  # DCAE block widths (GIVEPose MAPEncoder(3, featdim=256))
     dcn_group: int = 4
     fuse_channels: int = 256              # backbone 1x1 projection before the concat
     vit_dim: int = 128                    # C1 encoder width / depth / heads
@@ -115,9 +118,23 @@ def _conv_gn(cin, cout, act, k=3, stride=1):
     return [nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), _gn(cout), act()]
 
 
+def _normal_init(module: nn.Module, std: float, types=(nn.Conv2d, nn.ConvTranspose2d, nn.Linear)) -> None:
+    """N(0, std) weights and zero biases for every ``types`` layer inside ``module`` (mmcv's normal_init)."""
+    for m in module.modules():
+        if isinstance(m, types):
+            nn.init.normal_(m.weight, std=std)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
 class TopDownDecoder(nn.Module):
-    """(B, cin, r, r) -> (B, cout, out_res, out_res): deconv x2, then bilinear x2 blocks; num_convs 3x3 convs (GN,
-    GELU) per block; final 1x1 conv. out_res / r must be a power of two >= 2."""
+    """(B, cin, r, r) -> (B, cout, out_res, out_res): deconv x2, then bilinear x2 blocks (align_corners=True);
+    num_convs 3x3 convs (GN, GELU) per block; final 1x1 conv. out_res / r must be a power of two >= 2.
+
+    GIVEPose ``network/xyz_head.py`` TopDownXyzHead (up types deconv, bilinear, bilinear; its bilinear layer is
+    ``nn.UpsamplingBilinear2d``, i.e. align_corners=True); init as there: deconv and convs N(0, 0.001), the output
+    conv N(0, 0.01), zero biases.
+    """
 
     def __init__(self, cin: int, width: int, in_res: int, out_res: int, cout: int = 3, num_convs: int = 2):
         super().__init__()
@@ -128,36 +145,46 @@ class TopDownDecoder(nn.Module):
         for _ in range(num_convs):
             blocks += _conv_gn(width, width, nn.GELU)
         for _ in range(int(n) - 1):
-            blocks.append(nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False))
+            blocks.append(nn.Upsample(scale_factor=2, mode="bilinear", align_corners=True))
             for _ in range(num_convs):
                 blocks += _conv_gn(width, width, nn.GELU)
         self.body = nn.Sequential(*blocks)
         self.out = nn.Conv2d(width, cout, 1)
+        _normal_init(self.body, 0.001)
+        _normal_init(self.out, 0.01)
 
     def forward(self, x):
         return self.out(self.body(x))
 
 
 class MapEncoder(nn.Module):
-    """Encoder of a 3-channel map (B, 3, M, M) -> (B, enc[-1], M/8, M/8).
+    """Encoder of a 3-channel map (B, 3, M, M) -> (B, enc[-1], M/8, M/8): three stride-2 blocks.
 
-    kind 'dcn' (DCAE): 1x1 conv 3->enc[0], then 3 stride-2 DCNv3 (k=3) + GN + ReLU: enc[0]->enc[0]->enc[1]->enc[2].
-    kind 'conv' (CAE, C0): the same with plain 3x3 stride-2 convs.
+    kind 'dcn' (DCAE; GIVEPose ``network/conv_pnp_net.py`` MAPEncoder with ``network/dcnv3.py`` DCNv3_C): each
+      block is a 1x1 conv (cin -> enc[i], with bias) -> DCNv3(enc[i], k 3, stride 2, ``group``, offset_scale 1)
+      -> GN -> ReLU; widths 3 -> enc[0] -> enc[1] -> enc[2] (the paper: 256, 256, 256, GN 32 groups).
+    kind 'conv' (CAE, C0; the same MAPEncoder without DCN): 3x3 stride-2 convs (no bias) -> GN -> ReLU.
+    Init as MAPEncoder: every conv and linear inside (1x1 convs, DCNv3's depthwise conv and its input / offset /
+    mask / output projections) N(0, 0.001) with zero biases, so offsets start near 0 and the modulation near
+    uniform. Our DCNv3 predicts the offsets at the output resolution (its depthwise conv has the layer's stride);
+    the official CUDA op instead indexes an input-resolution offset map at output positions, which we do not copy.
     """
 
     def __init__(self, enc, kind: str = "dcn", group: int = 4):
         super().__init__()
-        c = [enc[0], enc[0], enc[1], enc[2]]
-        self.stem = nn.Conv2d(3, c[0], 1)
+        c = [3, *enc]
         layers = []
         for i in range(3):
-            op = (DCNv3(c[i], c[i + 1], 3, stride=2, group=group) if kind == "dcn"
-                  else nn.Conv2d(c[i], c[i + 1], 3, 2, 1, bias=False))
-            layers += [op, _gn(c[i + 1]), nn.ReLU(inplace=True)]
+            if kind == "dcn":
+                layers += [nn.Conv2d(c[i], c[i + 1], 1), DCNv3(c[i + 1], c[i + 1], 3, stride=2, group=group)]
+            else:
+                layers.append(nn.Conv2d(c[i], c[i + 1], 3, 2, 1, bias=False))
+            layers += [_gn(c[i + 1]), nn.ReLU(inplace=True)]
         self.body = nn.Sequential(*layers)
+        _normal_init(self.body, 0.001)
 
     def forward(self, x):
-        return self.body(self.stem(x))
+        return self.body(x)
 
 
 class ViTEncoder(nn.Module):
@@ -184,7 +211,9 @@ class ViTEncoder(nn.Module):
 class PatchPnP(nn.Module):
     """GDR-Net-style Patch-PnP: (B, cin, M, M) -> rot6d (B, 6) allocentric, site (B, 3) = [dx, dy, z_site].
 
-    3 stride-2 convs (GN, ReLU) -> flatten -> fc fc[0] -> fc fc[1] -> {rot6d, (dx, dy)}; separate fc branch -> z.
+    3 stride-2 convs (GN, ReLU) -> flatten -> {fc fc[0] -> fc fc[1] -> rot6d, (dx, dy)} and a separate branch from
+    the same flattened features fc fc[0] -> fc fc[1] -> z (GIVEPose ``network/conv_pnp_net.py`` ConvPnPNet:
+    fc1/fc2 and fc1_z/fc2_z, 8192 -> 1024 -> 256 at the paper's widths; LeakyReLU 0.1).
     rot6d is biased to the identity and z to ``z_init`` so the initial pose is sane.
     """
 
@@ -196,9 +225,8 @@ class PatchPnP(nn.Module):
         self.convs = nn.Sequential(*layers)
         flat = ch * (map_size // 8) ** 2
         act = lambda: nn.LeakyReLU(0.1, inplace=True)  # noqa: E731
-        self.fc1 = nn.Sequential(nn.Linear(flat, fc[0]), act())
-        self.fc_rt = nn.Sequential(nn.Linear(fc[0], fc[1]), act())
-        self.fc_z = nn.Sequential(nn.Linear(fc[0], fc[1]), act(), nn.Linear(fc[1], 1))
+        self.fc_rt = nn.Sequential(nn.Linear(flat, fc[0]), act(), nn.Linear(fc[0], fc[1]), act())
+        self.fc_z = nn.Sequential(nn.Linear(flat, fc[0]), act(), nn.Linear(fc[0], fc[1]), act(), nn.Linear(fc[1], 1))
         self.fc_r = nn.Linear(fc[1], 6)
         self.fc_xy = nn.Linear(fc[1], 2)
         for lin in (self.fc_r, self.fc_xy, self.fc_z[-1]):
@@ -209,7 +237,7 @@ class PatchPnP(nn.Module):
             self.fc_z[-1].bias.fill_(z_init * 64.0 / map_size)
 
     def forward(self, x):
-        h = self.fc1(self.convs(x).flatten(1))
+        h = self.convs(x).flatten(1)
         g = self.fc_rt(h)
         return self.fc_r(g), torch.cat((self.fc_xy(g), self.fc_z(h)), dim=1)
 
@@ -229,12 +257,25 @@ class SizeHead(nn.Module):
         return self.net(feat.amax(dim=(2, 3))[..., None])[..., 0] + mean_size
 
 
+def wild6d_depth_calibration(t_over_s: torch.Tensor, K: torch.Tensor, datasets) -> torch.Tensor:
+    """Test-time focal-length calibration of GIVEPose (``network/pose_utils/pose_from_pred_centroid_z.py``, test
+    branch): for Wild6D rows the predicted depth is multiplied by fx / 590 (the network learns depth at REAL275-like
+    focal lengths); x and y are back-projected from that depth, so the whole t/s scales.
+    t_over_s (B, 3); K (B, 3, 3); datasets: B dataset names (conventions.DATASETS)."""
+    wild = torch.tensor([d == "wild6d" for d in datasets], device=t_over_s.device)
+    if not wild.any():
+        return t_over_s
+    f = torch.where(wild, K[:, 0, 0].to(t_over_s.dtype) / cv.WILD6D_FX_REF, torch.ones_like(K[:, 0, 0]))
+    return t_over_s * f[:, None]
+
+
 class GIVEPose(nn.Module):
     """forward(batch) -> dict (see module docstring; batch contract in losses.py / train-loop's data.py):
 
     'nocs', 'ivfc' : (B, 3, M, M) predicted maps in NOCS units, or None (oracle; 'nocs' None for no branch)
     'rot6d' (B, 6); 'R_allo' (B, 3, 3); 'R' (B, 3, 3) egocentric (allo_to_ego with the predicted t/s);
-    'site' (B, 3) [dx, dy, z_site]; 't_over_s' (B, 3) = site_decode(site, crop_center, crop_size, K, M);
+    'site' (B, 3) [dx, dy, z_site]; 't_over_s' (B, 3) = site_decode(site, crop_center, crop_size, K, M), in eval
+    mode calibrated for Wild6D rows (batch 'dataset'; wild6d_depth_calibration);
     'size' (B, 3) NOCS-normalized extents (not L2-normalized; normalise at test time).
     """
 
@@ -288,6 +329,8 @@ class GIVEPose(nn.Module):
             size = self.size_head(feat, batch["mean_size"])
         R_allo = G.rot6d_to_matrix(rot6d)
         t_over_s = G.site_decode(site, batch["crop_center"], batch["crop_size"], batch["K"], cfg.map_size)
+        if not self.training and "dataset" in batch:
+            t_over_s = wild6d_depth_calibration(t_over_s, batch["K"], batch["dataset"])
         R = G.allo_to_ego(R_allo, t_over_s)
         return {"nocs": nocs, "ivfc": ivfc, "rot6d": rot6d, "R_allo": R_allo, "R": R, "site": site,
                 "t_over_s": t_over_s, "size": size}

@@ -1,8 +1,8 @@
-"""GIVEPose training loop: presets, RAdam + Lookahead ("Ranger"), flat-then-cosine schedule, checkpoints, resume.
+"""GIVEPose training loop: presets, Ranger2020 (optim.py), flat-then-cosine schedule, checkpoints, resume.
 
 A run directory ``RUN`` holds
 * ``config.json``   : the training options, the model config and the category mean sizes (written once);
-* ``checkpoint.pt`` : model, optimizer (with Lookahead's slow weights), scheduler, iteration / epoch / batch in
+* ``checkpoint.pt`` : model, optimizer (Ranger's state, slow weights), scheduler, iteration / epoch / batch in
   epoch, RNG states, config; rewritten atomically (temp name + rename) every ``ckpt_every`` iterations and at the end;
 * ``log.jsonl``     : one JSON line per logged step: iter, epoch, lr, seconds, and the mean of every loss term
   over the iterations since the previous line.
@@ -12,7 +12,6 @@ size and worker count are unchanged (the shard split across workers depends on t
 from __future__ import annotations
 
 import json
-import math
 import os
 import random
 import time
@@ -28,14 +27,16 @@ from ..errors import IvfcError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
 from .losses import compute_losses
 from .model import GIVEPose, ModelConfig
+from .optim import FlatCosine, Ranger
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
 LOG = "log.jsonl"
 
 PRESETS: dict[str, dict] = {
-    # the paper's setting (REFERENCE §4): 300 epochs of 16k images, batch 48, Ranger lr 1e-3 wd 0.01
-    "paper": dict(model="paper", batch_size=48, lr=1e-3, weight_decay=0.01, epochs=300, iters=None,
+    # GIVEPose's setting (config/config.py, engine/train.py): 300 epochs of 16k images, batch 48, Ranger2020 lr 1e-3
+    # with weight decay 0 (the value its OPTIMIZER_CFG passes to the optimizer)
+    "paper": dict(model="paper", batch_size=48, lr=1e-3, weight_decay=0.0, epochs=300, iters=None,
                   epoch_samples=16000, warmup=100, anneal_from=0.72, clip=5.0, workers=8, threads=None, cache=False,
                   dzi=(0.25, 0.25)),
     # ~4 minutes on 2 CPU cores (tiny ResNet, 96 px input, 24 px maps): data in the main process + one torch thread
@@ -99,67 +100,13 @@ class TrainConfig:
 
 
 # ------------------------------------------------------------------------------------------- optimizer
-class Lookahead:
-    """Lookahead (Zhang et al. 2019) around an optimizer: every k steps, slow += alpha (fast - slow), fast = slow."""
-
-    def __init__(self, base: torch.optim.Optimizer, k: int = 6, alpha: float = 0.5):
-        self.base, self.k, self.alpha, self.steps = base, int(k), float(alpha), 0
-        self.slow = [[p.detach().clone() for p in g["params"]] for g in base.param_groups]
-
-    @property
-    def param_groups(self):
-        return self.base.param_groups
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        self.base.zero_grad(set_to_none=set_to_none)
-
-    @torch.no_grad()
-    def step(self) -> None:
-        self.base.step()
-        self.steps += 1
-        if self.steps % self.k == 0:
-            for g, slow in zip(self.base.param_groups, self.slow):
-                for p, q in zip(g["params"], slow):
-                    q.add_(p - q, alpha=self.alpha)
-                    p.copy_(q)
-
-    def state_dict(self) -> dict:
-        return {"base": self.base.state_dict(), "steps": self.steps, "slow": self.slow, "k": self.k,
-                "alpha": self.alpha}
-
-    def load_state_dict(self, sd: dict) -> None:
-        self.base.load_state_dict(sd["base"])
-        self.steps, self.k, self.alpha = sd["steps"], sd["k"], sd["alpha"]
-        with torch.no_grad():
-            for slow, saved in zip(self.slow, sd["slow"]):
-                for q, s in zip(slow, saved):
-                    q.copy_(s)
-
-
-class FlatCosine:
-    """LR factor at iteration i: linear warm-up from 0.001 over ``warmup`` its, flat, cosine to 0 from
-    ``anneal_from`` x total (GDR-Net's 'flat_and_anneal')."""
-
-    def __init__(self, total: int, warmup: int, anneal_from: float):
-        self.total, self.warmup, self.anneal_from = int(total), int(warmup), float(anneal_from)
-
-    def __call__(self, i: int) -> float:
-        f = 1.0
-        if i < self.warmup:
-            a = i / self.warmup
-            f = 0.001 * (1 - a) + a
-        start = self.anneal_from * self.total
-        if i >= start and self.total > start:
-            f *= 0.5 * (1 + math.cos(math.pi * (i - start) / (self.total - start)))
-        return f
-
-
 def build_optimizer(model: torch.nn.Module, cfg: TrainConfig, total: int):
-    """(Lookahead(RAdam, decoupled weight decay), LambdaLR(FlatCosine)) for the model's trainable parameters."""
+    """(Ranger2020, LambdaLR(FlatCosine)) for the model's trainable parameters (GIVEPose
+    ``tools/solver_utils.py``: Ranger(params, lr, weight_decay) with Ranger2020's other defaults)."""
     params = [p for p in model.parameters() if p.requires_grad]
-    base = torch.optim.RAdam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, decoupled_weight_decay=True)
-    sched = torch.optim.lr_scheduler.LambdaLR(base, FlatCosine(total, cfg.warmup, cfg.anneal_from))
-    return Lookahead(base), sched
+    opt = Ranger(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, FlatCosine(total, cfg.warmup, cfg.anneal_from))
+    return opt, sched
 
 
 # ------------------------------------------------------------------------------------------- helpers
