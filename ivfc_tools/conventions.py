@@ -63,6 +63,8 @@ NOCS_IMAGE_SIZE = (640, 480)
 """(width, height) of REAL275 / CAMERA25 frames."""
 WILD6D_IMAGE_SIZE = (480, 640)
 """(width, height) of Wild6D frames (portrait)."""
+WILD6D_FX_REF = 590.0
+"""Predicted depth is rescaled by fx / 590 on Wild6D at test time (GIVEPose/LaPose ``network/``)."""
 CAMERA_DEPTH_BACKGROUND = 32001
 """CAMERA25 depth value that SPD maps to 0 (no depth)."""
 MASK_BACKGROUND = 255

@@ -10,7 +10,7 @@ from ivfc_tools.datasets.base import Skip
 from ivfc_tools.datasets.labels import apply_mug_meta
 from ivfc_tools.render.export import ExportError, export_givepose, export_png_path, missing_labels
 from ivfc_tools.render.maps import MapParams
-from ivfc_tools.render.pipeline import Worker
+from ivfc_tools.render.worker import Worker
 from ivfc_tools.render.raycast import RaycastBackend
 from helpers.render_fixtures import fixture_consensus, make_scenes
 

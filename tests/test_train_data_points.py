@@ -6,7 +6,7 @@ import trimesh
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.render.maps import MapParams, model_surface_points, render_instance
-from ivfc_tools.render.pipeline import Worker, read_frame_images
+from ivfc_tools.render.worker import Worker, read_frame_images
 from ivfc_tools.shards import ShardError
 from ivfc_tools.shards.reader import decode_members
 from ivfc_tools.shards.writer import encode_sample
