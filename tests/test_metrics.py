@@ -251,8 +251,10 @@ def test_extra_and_missed_predictions_lower_ap_as_voc():
     for p, key in (("scale_agnostic", "NIoU25"), ("scale_agnostic", "NIoU75"), ("absolute", "IoU50")):
         assert m[p]["per_class"]["laptop"][key] == pytest.approx(want)
         assert m[p]["mean"][key] == pytest.approx(want)  # only laptop has GT
-    # NOCS scores pose only on pairs matched at IoU 0.1: the FP and the miss do not count there
-    assert m["scale_agnostic"]["mean"]["5deg_0.2d"] == pytest.approx(100.0)
+    # pose APs count only predictions matched at IoU 0.1 (the FP is dropped); GIVEPose keeps the missed GT in
+    # the denominator, NOCS drops it
+    assert m["scale_agnostic"]["mean"]["5deg_0.2d"] == pytest.approx(100 * 2 / 3)
+    assert M.evaluate(images, "nocs")["scale_agnostic"]["mean"]["5deg_0.2d"] == pytest.approx(100.0)
     assert m["counts"]["per_class"]["laptop"] == {"gt": 3, "pred": 3, "gt_matched_iou10_scale_agnostic": 2,
                                                   "gt_matched_iou10_absolute": 2}
     # a duplicate detection of a matched GT is a false positive
@@ -304,7 +306,7 @@ def _reference_iou_match(overlaps, thr):
     P, G = overlaps.shape
     pm, gm = -np.ones(P, int), -np.ones(G, int)
     for i in range(P):
-        for j in np.argsort(-overlaps[i], kind="stable"):
+        for j in np.argsort(overlaps[i])[::-1]:
             if gm[j] > -1:
                 continue
             if overlaps[i, j] < thr:
@@ -319,7 +321,7 @@ def _reference_pose_match(deg, sh, d, t):
     P, G = deg.shape
     pm, gm = -np.ones(P, int), -np.ones(G, int)
     for i in range(P):
-        for j in np.argsort(deg[i] + sh[i], kind="stable"):
+        for j in np.argsort(deg[i] + sh[i]):
             if gm[j] > -1 or deg[i, j] > d or sh[i, j] > t:
                 continue
             gm[j], pm[i] = i, j

@@ -1,24 +1,38 @@
-"""Category-level pose metrics exactly as the NOCS / SPD / LaPose / GIVEPose evaluators compute them.
+"""Category-level pose metrics as the GIVEPose / LaPose and the NOCS / SPD evaluators compute them.
 
-Semantics (REFERENCE §6; where the public evaluators differ, the choice is stated):
+Two protocols (``evaluate(..., protocol=)``); both follow the per-image, per-class loops of the public code:
 
-* 3D box: the 8 corners ``±scales/2`` in the NOCS frame, mapped to the camera by the 4x4 ``[sR | t]``.
-  3D IoU = IoU of the two *camera-frame axis-aligned* boxes around those corners (what the NOCS code computes).
-  NOCS/SPD took min/max over axis 0 of the (3, 8) corner array (a bug); GIVEPose/LaPose fixed it (axis 1, i.e.
-  per coordinate). Default: the fix; ``nocs_axis_bug=True`` reproduces the old numbers.
-* Symmetry: bottle/bowl/can, and a mug whose ground truth has ``handle_visibility == 0``, are y-symmetric:
-  IoU = max over the prediction rotated about its own y axis by 2*pi*i/20, i = 0..19; rotation error = angle
-  between the two y axes. Otherwise the geodesic angle of R_pred R_gt^T. R = sR / cbrt(det(sR)).
-* Matching per image and class, predictions in descending score order (stable for ties), greedy as VOC/NOCS:
-  each prediction takes the unmatched GT of highest IoU; a match needs IoU > threshold (strictly, as the code).
-  Pose ("Pose_Only" in NOCS ``compute_degree_cm_mAP``): only predictions and GTs matched at IoU 0.1 take part;
-  a prediction then takes the unmatched GT with the smallest (degree + shift) sum within both thresholds
-  (error <= threshold). So a missed or extra detection lowers IoU AP but not pose AP (NOCS behaviour).
-* AP: VOC all-point interpolation over all images of a class (precision envelope integrated over recall).
-  Mean over the classes 1..6 that have at least one GT instance.
-* Scale-agnostic pass: every [sR | t] is divided by its metric diagonal s * ||scales|| (= s for the unit-norm
-  NOCS extents) and sizes are normalized to unit norm: t becomes t/s, shifts are in units of the diagonal (d).
-  Absolute pass: as stored, shifts in cm.
+* ``givepose`` (default): GIVEPose ``evaluation/eval_utils_cass.py: compute_degree_cm_mAP`` with
+  ``use_matches_for_pose=True`` (the default of its ``config/config.py``; LaPose is the same). Predictions not
+  matched to a GT at 3D IoU > 0.1 are dropped from the pose metrics; the remaining ones are re-matched by pose
+  error against **all** GTs of the class, and **all** GTs stay in the pose-AP denominator (a missed GT lowers
+  every pose AP). 3D IoU with per-coordinate min/max (``real_iou=True``). Rotation: arccos without clipping, so a
+  cosine a rounding error outside [-1, 1] gives NaN, which passes every degree threshold (as the reference).
+  "No shift limit" = 100000 (cm, or 1000 d).
+* ``nocs``: SPD ``lib/utils.py: compute_mAP`` (from NOCS ``utils.py``) with ``use_matches_for_pose=True``: the GTs
+  not matched at IoU 0.1 are dropped too (pose APs ignore missed GTs). 3D IoU with the NOCS/SPD min/max over axis 0
+  of the (3, 8) corner array (per corner, over its coordinates). Rotation cosine clipped to [-1, 1].
+  "No shift limit" = 100 (cm, or 1 d).
+
+Common rules:
+
+* 3D box: the 8 corners ``±scales/2`` mapped to the camera by the 4x4 ``[sR | t]``; IoU of the camera-frame
+  axis-aligned boxes around them, stored in float32 as the reference. bottle/bowl/can, and a mug whose GT has
+  ``handle_visibility == 0``, are y-symmetric: IoU = max over the prediction turned about its own y axis by
+  2*pi*i/20, i = 0..19; rotation error = angle between the y axes. Otherwise the geodesic angle of R1 R2^T,
+  R = sR / cbrt(det(sR)). Shift = ||t1 - t2|| * 100 (cm; or percent of s in the scale-agnostic pass).
+* Per image and class, predictions are ranked by ``np.argsort(scores)[::-1]`` (ties reversed). IoU matching at each
+  threshold: each prediction walks the GTs in ``np.argsort(iou)[::-1]`` order, skips taken ones, stops at the first
+  IoU < threshold and matches at IoU > threshold. Pose matching at each (degree, shift) cell: each prediction walks
+  the GTs in ``np.argsort(degree + shift)`` order and takes the first untaken one with degree <= d and shift <= t.
+* AP per class: the matches of all images are concatenated in image order (within an image in the ranked order),
+  re-ranked by ``np.argsort(scores)[::-1]`` over the concatenation (equal scores, e.g. the 1s of a GT-box
+  evaluation, therefore come out in reverse concatenation order), VOC all-point interpolation:
+  (1 / n_gt) * sum over true positives of the precision envelope. ``mean`` averages the classes with at least one
+  GT (the reference averages all six, where a class without GT scores 0; the two agree when every class has GT).
+* Absolute pass: the RTs as stored (t in metres, shifts in cm). Scale-agnostic pass (GIVEPose ``evaluate.py``):
+  both RTs divided by cbrt(det(sR)) only (sizes untouched), shifts in units of s (``d``, the NOCS diagonal when
+  sizes are unit-norm), thresholds 0.01 d apart.
 """
 from __future__ import annotations
 
@@ -27,16 +41,30 @@ import numpy as np
 from ivfc_tools.conventions import CATEGORIES, SYMMETRIC
 
 N_SYM_ROTATIONS = 20
-IOU_THRESHOLDS = np.round(np.linspace(0.0, 1.0, 101), 2)
-"""IoU thresholds of the AP-vs-IoU curve (contains 0.1, the pose-matching threshold, exactly)."""
+PROTOCOLS: tuple[str, ...] = ("givepose", "nocs")
+DEFAULT_PROTOCOL = "givepose"
+PROTOCOL_TITLES = {
+    "givepose": "GIVEPose/LaPose protocol (all GTs in the pose APs)",
+    "nocs": "NOCS/SPD protocol (pose APs over GTs matched at IoU 0.1)",
+}
+IOU_THRESHOLDS = np.arange(101) / 100
+"""IoU thresholds of the AP-vs-IoU curve, i / 100 as the reference (contains 0.1, the pose-matching threshold)."""
 POSE_IOU_THRESHOLD = 0.1
 DEGREE_THRESHOLDS = np.concatenate([np.arange(61, dtype=np.float64), [360.0]])
 """Rotation thresholds in degrees; 360 = no rotation limit."""
-SHIFT_THRESHOLDS = {
-    "scale_agnostic": np.concatenate([np.round(np.arange(51) * 0.01, 2), [np.inf]]),  # units of d
-    "absolute": np.concatenate([np.arange(21) * 0.5, [np.inf]]),  # cm
+SHIFT_THRESHOLDS = {  # in the reference's units: percent of s (scale-agnostic), cm (absolute); "no limit" appended
+    "scale_agnostic": np.arange(51, dtype=np.float64),
+    "absolute": np.arange(21) * 0.5,
 }
+NO_SHIFT_LIMIT = {"givepose": 100000.0, "nocs": 100.0}
 SHIFT_UNITS = {"scale_agnostic": "d", "absolute": "cm"}
+SHIFT_TO_UNIT = {"scale_agnostic": 0.01, "absolute": 1.0}  # reference unit -> reported unit
+
+
+def shift_thresholds(pass_name: str, protocol: str) -> np.ndarray:
+    """Shift thresholds of a pass in the reference's units, the protocol's "no limit" last."""
+    return np.concatenate([SHIFT_THRESHOLDS[pass_name], [NO_SHIFT_LIMIT[protocol]]])
+
 
 # key -> ("iou", threshold) or ("pose", degrees, shift); values reported in percent
 METRIC_KEYS: dict[str, dict[str, tuple]] = {
@@ -104,21 +132,32 @@ def iou_3d(pred_RT, gt_RT, pred_scales, gt_scales, symmetric: bool, nocs_axis_bu
     return float(iou_matrix(pred_RT, gt_RT, pred_scales, gt_scales, [symmetric], nocs_axis_bug)[0, 0])
 
 
-def rotation_error_deg(pred_RT, gt_RT, symmetric: bool) -> float:
-    """Rotation error (degrees) of two (4, 4) [sR | t]: angle between the y axes if ``symmetric``, else geodesic.
+def pose_errors(pred_RTs, gt_RTs, symmetric, clip: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation error (P, G) in degrees and shift (P, G) = ||t_pred - t_gt|| * 100 of (P, 4, 4) and (G, 4, 4) [sR | t].
 
-    The scale is removed first (R = sR / cbrt(det(sR))).
+    symmetric (G,) bool: angle between the y axes; otherwise geodesic. R = sR / cbrt(det(sR)). ``clip`` clamps the
+    cosine to [-1, 1] (NOCS/SPD); without it a cosine outside gives NaN (GIVEPose).
     """
-    R1 = np.asarray(pred_RT, dtype=np.float64)[:3, :3]
-    R2 = np.asarray(gt_RT, dtype=np.float64)[:3, :3]
-    R1 = R1 / np.cbrt(np.linalg.det(R1))
-    R2 = R2 / np.cbrt(np.linalg.det(R2))
-    if symmetric:
-        y1, y2 = R1[:, 1], R2[:, 1]
-        cos = y1 @ y2 / (np.linalg.norm(y1) * np.linalg.norm(y2))
-    else:
-        cos = (np.trace(R1 @ R2.T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    pred_RTs = np.asarray(pred_RTs, dtype=np.float64).reshape(-1, 4, 4)
+    gt_RTs = np.asarray(gt_RTs, dtype=np.float64).reshape(-1, 4, 4)
+    R1 = pred_RTs[:, :3, :3] / np.cbrt(np.linalg.det(pred_RTs[:, :3, :3]))[:, None, None]
+    R2 = gt_RTs[:, :3, :3] / np.cbrt(np.linalg.det(gt_RTs[:, :3, :3]))[:, None, None]
+    y1, y2 = R1[:, :, 1], R2[:, :, 1]
+    cos_y = (y1 @ y2.T) / (np.linalg.norm(y1, axis=1)[:, None] * np.linalg.norm(y2, axis=1)[None, :])
+    cos_full = (np.trace(R1[:, None] @ np.swapaxes(R2, -1, -2)[None], axis1=-2, axis2=-1) - 1.0) / 2.0
+    cos = np.where(np.asarray(symmetric, dtype=bool).reshape(1, -1), cos_y, cos_full)
+    if clip:
+        cos = np.clip(cos, -1.0, 1.0)
+    with np.errstate(invalid="ignore"):
+        deg = np.degrees(np.arccos(cos))
+    shift = np.linalg.norm(pred_RTs[:, None, :3, 3] - gt_RTs[None, :, :3, 3], axis=-1) * 100.0
+    return deg, shift
+
+
+def rotation_error_deg(pred_RT, gt_RT, symmetric: bool) -> float:
+    """Rotation error (degrees) of two (4, 4) [sR | t]: angle between the y axes if ``symmetric``, else geodesic
+    (scale removed first, cosine clipped)."""
+    return float(pose_errors(pred_RT, gt_RT, [symmetric])[0][0, 0])
 
 
 def translation_error(pred_RT, gt_RT) -> float:
@@ -127,24 +166,25 @@ def translation_error(pred_RT, gt_RT) -> float:
     return float(np.linalg.norm(d))
 
 
-def to_scale_agnostic(RTs: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 4, 4) [sR | t], (n, 3) extents -> [R | t/D], unit-norm extents, D = cbrt(det(sR)) * ||extents||."""
+def to_scale_agnostic(RTs: np.ndarray) -> np.ndarray:
+    """(n, 4, 4) [sR | t] -> [R | t/s], s = cbrt(det(sR)) (GIVEPose ``evaluate.py``; sizes are left as they are)."""
     RTs = np.asarray(RTs, dtype=np.float64).reshape(-1, 4, 4).copy()
-    scales = np.asarray(scales, dtype=np.float64).reshape(-1, 3)
-    norms = np.linalg.norm(scales, axis=1)
-    if np.any(norms <= 0):
-        raise ValueError("scale-agnostic evaluation needs non-zero extents")
-    diag = np.cbrt(np.linalg.det(RTs[:, :3, :3])) * norms
-    RTs[:, :3, :] /= diag[:, None, None]
-    return RTs, scales / norms[:, None]
+    RTs[:, :3, :] /= np.cbrt(np.linalg.det(RTs[:, :3, :3]))[:, None, None]
+    return RTs
 
 
 # ------------------------------------------------------------------------------------------- matching
-def match_iou(overlaps: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy VOC/NOCS matching at every threshold.
+def rank(scores: np.ndarray) -> np.ndarray:
+    """Indices by descending score as the reference ranks them: ``np.argsort(scores)[::-1]`` (ties reversed)."""
+    return np.argsort(np.asarray(scores, dtype=np.float64))[::-1]
 
-    overlaps : (P, G) IoU, predictions already in descending score order. Returns pred_match (K, P) and
-    gt_match (K, G): index of the matched GT / prediction, -1 if none. A pair matches if IoU > threshold.
+
+def match_iou(overlaps: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy NOCS matching at every threshold.
+
+    overlaps : (P, G) IoU, predictions already ranked. Each prediction walks the GTs in ``np.argsort(iou)[::-1]``
+    order, skips taken ones, stops at IoU < threshold, matches at IoU > threshold. Returns pred_match (K, P) and
+    gt_match (K, G): index of the matched GT / prediction, -1 if none.
     """
     P, G = overlaps.shape
     K = len(thresholds)
@@ -152,7 +192,7 @@ def match_iou(overlaps: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray,
     gt_match = -np.ones((K, G), dtype=np.int64)
     for i in range(P):
         done = np.zeros(K, dtype=bool)
-        for j in np.argsort(-overlaps[i], kind="stable"):
+        for j in np.argsort(overlaps[i])[::-1]:
             avail = ~done & (gt_match[:, j] < 0)
             iou = overlaps[i, j]
             done |= avail & (iou < thresholds)
@@ -163,23 +203,21 @@ def match_iou(overlaps: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray,
     return pred_match, gt_match
 
 
-def match_pose(deg: np.ndarray, shift: np.ndarray, deg_thr: np.ndarray, shift_thr: np.ndarray,
-               sort_key: np.ndarray | None = None) -> np.ndarray:
+def match_pose(deg: np.ndarray, shift: np.ndarray, deg_thr: np.ndarray, shift_thr: np.ndarray) -> np.ndarray:
     """Greedy NOCS pose matching on a (D, T) threshold grid.
 
-    deg, shift : (P, G) errors, predictions in descending score order. Each prediction takes the unmatched GT of
-    smallest ``sort_key`` (default deg + shift; NOCS: degrees + cm) with deg <= d and shift <= t.
-    Returns pred_match (D, T, P) bool.
+    deg, shift : (P, G) errors, predictions already ranked. Each prediction walks the GTs in
+    ``np.argsort(deg + shift)`` order and takes the first untaken one with neither deg > d nor shift > t (a NaN
+    error passes, as in the reference). Returns pred_match (D, T, P) bool.
     """
-    sort_key = deg + shift if sort_key is None else sort_key
     P, G = deg.shape
     D, T = len(deg_thr), len(shift_thr)
     pred_match = np.zeros((D, T, P), dtype=bool)
     gt_taken = np.zeros((D, T, G), dtype=bool)
     for i in range(P):
         done = np.zeros((D, T), dtype=bool)
-        for j in np.argsort(sort_key[i], kind="stable"):
-            ok = ~done & ~gt_taken[:, :, j] & (deg[i, j] <= deg_thr)[:, None] & (shift[i, j] <= shift_thr)[None, :]
+        for j in np.argsort(deg[i] + shift[i]):
+            ok = ~done & ~gt_taken[:, :, j] & ~(deg[i, j] > deg_thr)[:, None] & ~(shift[i, j] > shift_thr)[None, :]
             gt_taken[:, :, j] |= ok
             pred_match[:, :, i] |= ok
             done |= ok
@@ -189,14 +227,13 @@ def match_pose(deg: np.ndarray, shift: np.ndarray, deg_thr: np.ndarray, shift_th
 def voc_ap(matched: np.ndarray, scores: np.ndarray, n_gt: int) -> np.ndarray:
     """VOC all-point interpolated AP in [0, 1] (NOCS ``compute_ap_from_matches_scores``).
 
-    matched : (..., n) bool, true positives; scores : (n,). Ranked by descending score (stable for ties);
-    AP = (1/n_gt) * sum over true positives of the precision envelope max_{k >= i} precision_k. 0 if n_gt == 0.
+    matched : (..., n) bool, true positives; scores : (n,). Ranked by :func:`rank`; AP = (1/n_gt) * sum over true
+    positives of the precision envelope max_{k >= i} precision_k. 0 if n_gt == 0.
     """
     matched = np.asarray(matched, dtype=bool)
     if n_gt == 0 or matched.shape[-1] == 0:
         return np.zeros(matched.shape[:-1])
-    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
-    tp = matched[..., order]
+    tp = matched[..., rank(scores)]
     precision = np.cumsum(tp, axis=-1) / np.arange(1, tp.shape[-1] + 1)
     envelope = np.flip(np.maximum.accumulate(np.flip(precision, -1), axis=-1), -1)
     return np.sum(envelope * tp, axis=-1) / n_gt
@@ -213,7 +250,7 @@ class _ClassAccumulator:
     def __init__(self, n_deg: int, n_shift: int):
         self.iou_tp, self.iou_scores, self.n_gt = [], [], 0
         self.pose_tp, self.pose_scores, self.n_gt_pose = [], [], 0
-        self.n_pred = 0
+        self.n_pred = self.n_gt_matched = 0
         self.n_deg, self.n_shift = n_deg, n_shift
 
     def ap(self):
@@ -225,10 +262,9 @@ class _ClassAccumulator:
         return iou_ap, pose_ap
 
 
-def _evaluate_pass(results: list[dict], pass_name: str, nocs_axis_bug: bool) -> tuple[dict, dict, dict]:
-    deg_thr, shift_thr = DEGREE_THRESHOLDS, SHIFT_THRESHOLDS[pass_name]
-    shift_factor = 100.0 if pass_name == "absolute" else 1.0  # metres -> cm, as NOCS
-    sort_factor = 1.0 if pass_name == "absolute" else 100.0  # NOCS sorts by degree + cm; d -> percent of d
+def _evaluate_pass(results: list[dict], pass_name: str, protocol: str) -> tuple[dict, dict, dict]:
+    deg_thr, shift_thr = DEGREE_THRESHOLDS, shift_thresholds(pass_name, protocol)
+    givepose = protocol == "givepose"
     pose_k = int(np.flatnonzero(IOU_THRESHOLDS == POSE_IOU_THRESHOLD)[0])
     acc = {c: _ClassAccumulator(len(deg_thr), len(shift_thr)) for c in range(1, len(CATEGORIES) + 1)}
     for r in results:
@@ -236,40 +272,37 @@ def _evaluate_pass(results: list[dict], pass_name: str, nocs_axis_bug: bool) -> 
         gt_RTs, pred_RTs = np.asarray(r["gt_RTs"], np.float64), np.asarray(r["pred_RTs"], np.float64)
         gt_sc, pred_sc = np.asarray(r["gt_scales"], np.float64), np.asarray(r["pred_scales"], np.float64)
         if pass_name == "scale_agnostic":
-            gt_RTs, gt_sc = to_scale_agnostic(gt_RTs, gt_sc)
-            pred_RTs, pred_sc = to_scale_agnostic(pred_RTs, pred_sc)
+            gt_RTs, pred_RTs = to_scale_agnostic(gt_RTs), to_scale_agnostic(pred_RTs)
         hv = np.asarray(r["gt_handle_visibility"])
         scores = np.asarray(r["pred_scores"], np.float64)
         for c, a in acc.items():
             cat = CATEGORIES[c - 1]
             g = np.flatnonzero(gt_ids == c)
             p = np.flatnonzero(pred_ids == c)
-            p = p[np.argsort(-scores[p], kind="stable")]
+            p = p[rank(scores[p])]
             a.n_gt += len(g)
             a.n_pred += len(p)
             if len(g) == 0 and len(p) == 0:
                 continue
-            sym = [_is_symmetric(cat, hv[j] if cat == "mug" else 1) for j in g]
-            overlaps = iou_matrix(pred_RTs[p], gt_RTs[g], pred_sc[p], gt_sc[g], sym, nocs_axis_bug)
-            pm, gm = match_iou(overlaps, IOU_THRESHOLDS)
+            sym = np.array([_is_symmetric(cat, hv[j] if cat == "mug" else 1) for j in g], dtype=bool)
+            overlaps = iou_matrix(pred_RTs[p], gt_RTs[g], pred_sc[p], gt_sc[g], sym, nocs_axis_bug=not givepose)
+            pm, gm = match_iou(overlaps.astype(np.float32), IOU_THRESHOLDS)
             a.iou_tp.append(pm > -1)
             a.iou_scores.append(scores[p])
-            # pose: only pairs matched at IoU 0.1, re-matched by pose error
-            pi = np.flatnonzero(pm[pose_k] > -1)
-            gi = np.flatnonzero(gm[pose_k] > -1)
+            # pose: predictions matched at IoU 0.1, against all GTs (givepose) or the matched GTs (nocs)
+            pi = p[pm[pose_k] > -1]
+            a.n_gt_matched += int(np.sum(gm[pose_k] > -1))
+            gi = np.arange(len(g)) if givepose else np.flatnonzero(gm[pose_k] > -1)
             a.n_gt_pose += len(gi)
-            if len(pi) == 0:
-                continue
-            deg = np.array([[rotation_error_deg(pred_RTs[p[i]], gt_RTs[g[j]], sym[j]) for j in gi] for i in pi])
-            sh = np.array([[translation_error(pred_RTs[p[i]], gt_RTs[g[j]]) * shift_factor for j in gi] for i in pi])
-            a.pose_tp.append(match_pose(deg, sh, deg_thr, shift_thr, sort_key=deg + sh * sort_factor))
-            a.pose_scores.append(scores[p[pi]])
+            deg, sh = pose_errors(pred_RTs[pi], gt_RTs[g[gi]], sym[gi], clip=not givepose)
+            a.pose_tp.append(match_pose(deg, sh, deg_thr, shift_thr))
+            a.pose_scores.append(scores[pi])
 
     per_class, curves, counts = {}, {"iou": {}, "degree": {}, "shift": {}}, {}
     iou_aps, pose_aps = {}, {}
     for c, a in acc.items():
         cat = CATEGORIES[c - 1]
-        counts[cat] = {"gt": a.n_gt, "pred": a.n_pred, "gt_matched_iou10": a.n_gt_pose}
+        counts[cat] = {"gt": a.n_gt, "pred": a.n_pred, "gt_matched_iou10": a.n_gt_matched}
         if a.n_gt == 0:
             continue
         iou_aps[cat], pose_aps[cat] = a.ap()
@@ -283,7 +316,8 @@ def _evaluate_pass(results: list[dict], pass_name: str, nocs_axis_bug: bool) -> 
         curves["shift"][name] = (100 * pose_aps[name][-1, :]).tolist()
     curves["iou_thresholds"] = IOU_THRESHOLDS.tolist()
     curves["degree_thresholds"] = deg_thr.tolist()
-    curves["shift_thresholds"] = [float(x) if np.isfinite(x) else None for x in shift_thr]  # None = no limit
+    unit = SHIFT_TO_UNIT[pass_name]
+    curves["shift_thresholds"] = [round(float(x) * unit, 6) for x in shift_thr[:-1]] + [None]  # None = no limit
     curves["shift_unit"] = SHIFT_UNITS[pass_name]
     mean = per_class.pop("mean", {k: None for k in METRIC_KEYS[pass_name]})
     return {"mean": mean, "per_class": per_class}, curves, counts
@@ -296,32 +330,38 @@ def _metric_values(pass_name, iou_ap, pose_ap, deg_thr, shift_thr) -> dict[str, 
             v = iou_ap[int(np.flatnonzero(np.isclose(IOU_THRESHOLDS, spec[1]))[0])]
         else:
             d = int(np.flatnonzero(deg_thr == spec[1])[0])
-            t = len(shift_thr) - 1 if np.isinf(spec[2]) else int(np.flatnonzero(np.isclose(shift_thr, spec[2]))[0])
+            if np.isinf(spec[2]):
+                t = len(shift_thr) - 1
+            else:
+                t = int(np.flatnonzero(np.isclose(shift_thr * SHIFT_TO_UNIT[pass_name], spec[2]))[0])
             v = pose_ap[d, t]
         out[key] = round(float(100.0 * v), 6)
     return out
 
 
-def evaluate(results: list[dict], absolute: bool = True, nocs_axis_bug: bool = False, progress: bool = False) -> dict:
-    """NOCS-style metrics of results dicts (results.py format), values in percent.
+def evaluate(results: list[dict], protocol: str = DEFAULT_PROTOCOL, absolute: bool = True,
+             progress: bool = False) -> dict:
+    """Pose metrics of results dicts (results.py format) under ``protocol`` (``givepose`` | ``nocs``), in percent.
 
-    Returns ``{"scale_agnostic": {"mean": {key: %}, "per_class": {category: {key: %}}},
+    Returns ``{"protocol": name, "scale_agnostic": {"mean": {key: %}, "per_class": {category: {key: %}}},
     "absolute": same or None (if not ``absolute``), "curves": {pass: {"iou"|"degree"|"shift": {category|"mean":
     [AP %]}, "*_thresholds": [...] (shift None = no limit), "shift_unit": "d"|"cm"}},
     "counts": {"images": n, "per_class": {category: {"gt", "pred", "gt_matched_iou10_<pass>"}}}}``.
     ``per_class`` holds the classes with GT and ``mean`` averages them; mean values are None when no class has GT.
-    Curves: AP vs IoU; AP vs degree at no shift limit; AP vs shift at no rotation limit.
-    ``progress`` shows a tqdm bar per pass (REAL275-sized sets take about a minute on one core).
+    Curves: AP vs IoU; AP vs degree at no shift limit; AP vs shift at no rotation limit. Results are scored in
+    the given order (it decides the ranking of equal scores). ``progress`` shows a tqdm bar per pass.
     """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
     results = list(results)
-    out = {"scale_agnostic": None, "absolute": None, "curves": {}, "counts": {}}
+    out = {"protocol": protocol, "scale_agnostic": None, "absolute": None, "curves": {}, "counts": {}}
     for pass_name in ("scale_agnostic", "absolute") if absolute else ("scale_agnostic",):
         items = results
         if progress:
             from tqdm import tqdm
 
             items = tqdm(results, desc=f"metrics ({pass_name})", unit="image")
-        summary, curves, counts = _evaluate_pass(items, pass_name, nocs_axis_bug)
+        summary, curves, counts = _evaluate_pass(items, pass_name, protocol)
         out[pass_name] = summary
         out["curves"][pass_name] = curves
         out["counts"].setdefault("per_class", {})
