@@ -68,6 +68,8 @@ def synth(out: Path, scale: str, seed: int, layouts: str, overwrite: bool, worke
         total = lay.n_frames(SCALES[scale], layouts)
         with tqdm(total=total, desc="synth", unit="frame", disable=None) as bar:
             info = lay.generate(tmp, scale, seed, layouts, progress=bar, workers=workers)
+        from .detections import write_detections  # 2D detections of the test splits, for ivfc eval --dataset
+        write_detections(tmp, layouts, seed)
         old = None
         if out.exists():
             old = Path(tempfile.mkdtemp(prefix=out.name + ".old-", dir=out.parent))

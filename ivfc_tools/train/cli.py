@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from .metrics import DEFAULT_PROTOCOL, PROTOCOLS
 from .model import ORACLES, VARIANTS
 from .trainer import PRESETS
 
@@ -55,32 +56,54 @@ def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, w
 
 @click.command("eval")
 @click.option("--checkpoint", type=click.Path(exists=True), default=None, help="Run directory or checkpoint.pt.")
-@click.option("--shards", default=None, help="Test shards (with --checkpoint).")
+@click.option("--shards", default=None, help="Test shards (with --checkpoint): GT boxes as detections.")
+@click.option("--dataset", type=click.Choice(["real275", "camera25", "wild6d"]), default=None,
+              help="With --checkpoint, --root, --split: evaluate on 2D detections of this dataset split.")
+@click.option("--root", type=click.Path(exists=True, file_okay=False), default=None, help="Dataset root.")
+@click.option("--split", default=None, help="Dataset split (real275 test, camera25 val, wild6d test).")
+@click.option("--detections", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Folder of detection pkls (default: ROOT/detection_dualposenet/data/segmentation_results/"
+                   "{REAL275,CAMERA25,Wild6D}).")
 @click.option("--results", "results_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Evaluate the NOCS results pkls in this directory instead.")
+@click.option("--protocol", type=click.Choice(PROTOCOLS), default=DEFAULT_PROTOCOL, show_default=True,
+              help="givepose: GIVEPose/LaPose evaluator (all GTs in the pose APs); nocs: SPD/NOCS compute_mAP.")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @click.option("--untrained", is_flag=True, help="Evaluate the checkpoint's network at initialization.")
 @click.option("--with-untrained", is_flag=True, help="Also evaluate it at initialization and show both rows.")
 @click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True)
 @click.option("--workers", type=click.IntRange(0), default=0, show_default=True)
 @click.option("--quiet", is_flag=True)
-def eval_(checkpoint, shards, results_dir, out, untrained, with_untrained, batch_size, workers, quiet):
-    """Evaluate a checkpoint on test shards (GT boxes, GT metric scale), or any NOCS results pkls (--results)."""
-    from .evaluate import evaluate_checkpoint, evaluate_dir
+def eval_(checkpoint, shards, dataset, root, split, detections, results_dir, protocol, out, untrained, with_untrained,
+          batch_size, workers, quiet):
+    """Evaluate a checkpoint on 2D detections (--dataset/--root/--split) or on test shards with GT boxes
+    (--shards), or any NOCS results pkls (--results). Absolute metrics use the GT metric scale."""
+    from .evaluate import evaluate_checkpoint, evaluate_detections, evaluate_dir
     if (checkpoint is None) == (results_dir is None):
-        raise click.UsageError("give exactly one of --checkpoint (with --shards) or --results")
-    if checkpoint is not None and not shards:
-        raise click.UsageError("--checkpoint needs --shards")
+        raise click.UsageError("give exactly one of --checkpoint (with --shards or --dataset) or --results")
+    on_dets = dataset is not None or root is not None or split is not None or detections is not None
+    if checkpoint is not None and bool(shards) == on_dets:
+        raise click.UsageError("--checkpoint needs either --shards or --dataset/--root/--split")
+    if on_dets and (dataset is None or root is None or split is None):
+        raise click.UsageError("evaluation on detections needs --dataset, --root and --split")
     try:
-        if checkpoint is not None:
+        if checkpoint is not None and shards:
             m = evaluate_checkpoint(checkpoint, shards, out, untrained=untrained, batch_size=batch_size,
-                                    workers=workers, progress=not quiet, with_untrained=with_untrained)
+                                    workers=workers, progress=not quiet, with_untrained=with_untrained,
+                                    protocol=protocol)
+        elif checkpoint is not None:
+            m = evaluate_detections(checkpoint, dataset, root, split, out, detections, untrained=untrained,
+                                    with_untrained=with_untrained, batch_size=batch_size, progress=not quiet,
+                                    protocol=protocol)
         else:
-            m = evaluate_dir(results_dir, out)
+            m = evaluate_dir(results_dir, out, protocol=protocol)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
     mean = m["scale_agnostic"]["mean"]
-    click.echo("  ".join(f"{k} {v:.1f}" for k, v in mean.items() if v is not None))
+    click.echo(f"{protocol} protocol: " + "  ".join(f"{k} {v:.1f}" for k, v in mean.items() if v is not None))
+    if "detections" in m:
+        sk = m["detections"]["skipped"]
+        click.echo(f"detections: {m['detections']['detections']}, skipped: " + ", ".join(f"{k} {v}" for k, v in sk.items()))
     if "instance_accuracy" in m:
         rows = json.loads((Path(out) / "instances.json").read_text())
         for name, acc in rows.items():

@@ -1,6 +1,8 @@
-"""Evaluate a trained GIVEPose checkpoint on test shards: NOCS results pkls per frame, then the NOCS/LaPose metrics.
+"""Evaluate a trained GIVEPose checkpoint: NOCS results pkls per frame, then the metrics (``metrics.PROTOCOLS``).
 
-Every test instance is predicted from its ground-truth box (eval crop: bbox centre, side 1.5 max(w, h)); GT boxes
+Two inputs. ``evaluate_detections``: the dataset's frames and 2D detection files (``detections.py``), as the
+published GIVEPose/LaPose numbers. ``evaluate_checkpoint`` ("GT boxes"): the test shards, where
+every test instance is predicted from its ground-truth box (eval crop: bbox centre, side 1.5 max(w, h)); GT boxes
 act as the detections (pred_class_ids = GT class, pred_scores = 1, pred_bboxes = GT boxes), as with oracle ROIs.
 The model is scale-agnostic (it predicts R, t/s and the unit-norm size), so the results pkls use the GT metric
 scale s: ``pred_RTs = [s R | s (t/s)]``. The scale-agnostic metrics are unaffected by s; the absolute metrics are
@@ -30,13 +32,16 @@ from tqdm import tqdm
 from .. import conventions as cv
 from .data import ShardDataset, collate, is_symmetric
 from .geometry import rotation_error_deg
-from .metrics import evaluate
+from ..fsutil import write_json
+from . import detections as D
+from .metrics import DEFAULT_PROTOCOL, evaluate
 from .model import ModelConfig
 from .report import write_report
 from .results import load_results_dir, write_result
 from .trainer import build_model, load_checkpoint, pick_device, to_device
 
 GT_SCALE_NOTE = "absolute metrics use the GT metric scale (scale oracle); GT boxes as detections"
+DETECTIONS_NOTE = "absolute metrics use the GT metric scale (scale oracle); 2D detections"
 
 
 def _orthonormal(R: np.ndarray) -> np.ndarray:
@@ -118,16 +123,17 @@ def results_per_frame(preds) -> dict[str, dict]:
 
 
 def evaluate_results(results: list[dict], out, title: str = "ivfc evaluation", rows: dict | None = None,
-                     name: str = "ours") -> dict:
+                     name: str = "ours", protocol: str = DEFAULT_PROTOCOL) -> dict:
     """Metrics of NOCS results dicts, written as OUT/metrics.{json,md} and OUT/curves.png; returns the metrics."""
-    metrics = evaluate(results)
+    metrics = evaluate(results, protocol)
     write_report(metrics, out, title=title, rows=rows, name=name)
     return metrics
 
 
-def evaluate_dir(results_dir, out, title: str = "ivfc evaluation") -> dict:
-    """``ivfc eval --results DIR``: evaluate any NOCS results pkls (ours, SPD's, GIVEPose's) the same way."""
-    return evaluate_results(load_results_dir(results_dir), out, title=title)
+def evaluate_dir(results_dir, out, title: str = "ivfc evaluation", protocol: str = DEFAULT_PROTOCOL) -> dict:
+    """``ivfc eval --results DIR``: evaluate any NOCS results pkls (ours, SPD's, GIVEPose's) the same way, in
+    file-path order."""
+    return evaluate_results(load_results_dir(results_dir), out, title=title, protocol=protocol)
 
 
 def load_model(checkpoint, untrained: bool = False, device=None):
@@ -144,7 +150,7 @@ def load_model(checkpoint, untrained: bool = False, device=None):
 
 def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_size: int = 32, workers: int = 0,
                         rows: dict | None = None, device=None, progress: bool = True,
-                        with_untrained: bool = False) -> dict:
+                        with_untrained: bool = False, protocol: str = DEFAULT_PROTOCOL) -> dict:
     """Predict every instance of the test shards, write results pkls per frame and the metrics report into ``out``.
 
     checkpoint : a run directory or its checkpoint.pt. Returns the metrics dict (metrics.evaluate format).
@@ -153,7 +159,7 @@ def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_
     """
     if with_untrained and not untrained:
         mu = evaluate_checkpoint(checkpoint, shards, Path(out) / "untrained", untrained=True, batch_size=batch_size,
-                                 workers=workers, device=device, progress=progress)
+                                 workers=workers, device=device, progress=progress, protocol=protocol)
         rows = {"untrained": mu, **(rows or {})}
     device = pick_device(device)
     model, config = load_model(checkpoint, untrained, device)
@@ -169,8 +175,8 @@ def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_
         write_result(res_dir / f"results_{key}.pkl", res)
     what = "untrained" if untrained else "trained"
     label = f"{mcfg.oracle + ' oracle' if mcfg.oracle else mcfg.variant} ({what})"
-    metrics = evaluate_results(list(per_frame.values()), out, title=f"ivfc eval: {label}; {GT_SCALE_NOTE}",
-                               rows=rows, name=what)
+    metrics = evaluate_results(list(per_frame.values()), out, title=f"ivfc eval (GT boxes): {label}; {GT_SCALE_NOTE}",
+                               rows=rows, name=what, protocol=protocol)
     metrics["instance_accuracy"] = inst = instance_accuracy(preds)
     if rows and "untrained" in rows and "instance_accuracy" in rows["untrained"]:
         inst_rows = {"untrained": rows["untrained"]["instance_accuracy"], what: inst}
@@ -181,7 +187,76 @@ def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_
     os.replace(tmp, out / "instances.json")
     tmp = out / "eval.json.tmp"
     tmp.write_text(json.dumps({"checkpoint": str(checkpoint), "shards": ds.shards, "untrained": untrained,
-                               "instances": len(preds), "frames": len(per_frame), "note": GT_SCALE_NOTE},
+                               "instances": len(preds), "frames": len(per_frame), "note": GT_SCALE_NOTE,
+                               "input": "GT boxes", "protocol": protocol},
                               indent=1) + "\n")
     os.replace(tmp, out / "eval.json")
+    return metrics
+
+
+@torch.no_grad()
+def predict_detections(model, ds, det_dir, dataset: str, mean_sizes: dict, device, batch_size: int = 32,
+                       progress: bool = True) -> tuple[dict[str, dict], dict]:
+    """Per frame of the split (frame key -> NOCS results dict) from its detections file; skipped counts."""
+    from ..datasets.io import read_color
+
+    model.eval()
+    cfg = model.cfg
+    skipped = {r: 0 for r in D.SKIP_REASONS}
+    out, n_det = {}, 0
+    for frame in tqdm(ds.frames(), total=len(ds), desc="eval (detections)", unit="frame", disable=not progress):
+        dets = D.read_detections(Path(det_dir) / D.detection_name(dataset, frame.frame), (frame.height, frame.width))
+        n_det += len(dets["pred_class_ids"])
+        rgb = read_color(frame.color_path)
+        keep, inputs = D.frame_inputs(frame, rgb, dets, mean_sizes, cfg.input_size, cfg.map_size, skipped)
+        R, ts, size = [np.zeros((0, 3, 3))], [np.zeros((0, 3))], [np.zeros((0, 3))]
+        for i in range(0, len(inputs), batch_size):
+            chunk = inputs[i:i + batch_size]
+            batch = {k: torch.stack([x[k] for x in chunk]).to(device) for k in chunk[0]}
+            pred = model(batch)
+            R.append(_orthonormal(pred["R"].cpu().double().numpy()))
+            ts.append(pred["t_over_s"].cpu().double().numpy())
+            size.append(F.normalize(pred["size"].float(), dim=-1).cpu().double().numpy())
+        out[frame.frame.replace("/", "_")] = D.result_dict(frame, dets, keep, np.concatenate(R), np.concatenate(ts),
+                                                           np.concatenate(size))
+    return out, {"detections": n_det, "skipped": skipped}
+
+
+def evaluate_detections(checkpoint, dataset: str, root, split: str, out, detections=None, untrained: bool = False,
+                        with_untrained: bool = False, batch_size: int = 32, device=None, progress: bool = True,
+                        protocol: str = DEFAULT_PROTOCOL, rows: dict | None = None) -> dict:
+    """Predict every detection of a dataset split (``detections``: the folder of detection pkls, default where
+    GIVEPose looks under ``root``), write OUT/results/results_<frame key>.pkl, the report and OUT/eval.json
+    (counts of detections and of skipped ones by reason). Returns the metrics dict."""
+    from ..datasets import open_dataset
+
+    if with_untrained and not untrained:
+        mu = evaluate_detections(checkpoint, dataset, root, split, Path(out) / "untrained", detections, untrained=True,
+                                 batch_size=batch_size, device=device, progress=progress, protocol=protocol)
+        rows = {"untrained": mu, **(rows or {})}
+    det_dir = Path(detections) if detections else D.default_dir(dataset, root)
+    if not det_dir.is_dir():
+        raise D.DetectionError(f"{det_dir}: no detections folder")
+    device = pick_device(device)
+    model, config = load_model(checkpoint, untrained, device)
+    if model.cfg.oracle:
+        raise D.DetectionError(f"{checkpoint}: an oracle model needs GT maps; evaluate it with --shards")
+    mean_sizes = {int(k): v for k, v in config["mean_sizes"].items()}
+    ds = open_dataset(dataset, root, split)
+    per_frame, counts = predict_detections(model, ds, det_dir, dataset, mean_sizes, device, batch_size, progress)
+    out = Path(out)
+    res_dir = out / "results"
+    res_dir.mkdir(parents=True, exist_ok=True)
+    for key, res in per_frame.items():
+        write_result(res_dir / f"results_{key}.pkl", res)
+    what = "untrained" if untrained else "trained"
+    mcfg = model.cfg
+    metrics = evaluate_results(list(per_frame.values()), out,
+                               title=f"ivfc eval (detections): {mcfg.variant} ({what}); {DETECTIONS_NOTE}",
+                               rows=rows, name=what, protocol=protocol)
+    metrics["detections"] = counts
+    write_json(out / "eval.json", {"checkpoint": str(checkpoint), "dataset": dataset, "root": str(root),
+                                    "split": split, "detections_dir": str(det_dir), "untrained": untrained,
+                                    "frames": len(per_frame), **counts, "input": "detections",
+                                    "protocol": protocol, "note": DETECTIONS_NOTE})
     return metrics

@@ -10,7 +10,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from ivfc_tools.train.metrics import METRIC_KEYS
+from ivfc_tools.train.metrics import METRIC_KEYS, PROTOCOL_TITLES
 
 PASS_TITLES = {"scale_agnostic": "Scale-agnostic", "absolute": "Absolute (metric scale)"}
 
@@ -47,6 +47,8 @@ def markdown(metrics: dict, title: str = "ivfc evaluation", name: str = "ours",
     named = {name: metrics, **(rows or {})}
     counts = metrics.get("counts", {})
     lines = [f"# {title}", ""]
+    if metrics.get("protocol"):
+        lines += [f"Protocol: `{metrics['protocol']}` ({PROTOCOL_TITLES[metrics['protocol']]}).", ""]
     if counts:
         pc = counts.get("per_class", {})
         gts = ", ".join(f"{c} {v['gt']}" for c, v in pc.items() if v["gt"])

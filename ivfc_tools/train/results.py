@@ -91,21 +91,27 @@ def validate_result(d, path="<result>") -> dict:
     return out
 
 
-def read_result(path) -> dict:
-    """Load and validate one results pkl (ResultsError naming the file if unreadable or malformed)."""
+def load_pickle(path, error=None):
+    """The object in a pickle file (Python-2 pickles of the NOCS release as latin1). The one place results and
+    detection pkls are unpickled; ``error`` (default ResultsError) is raised ``"<path>: <problem>"``."""
+    error = error or ResultsError
     path = Path(path)
     try:
         with open(path, "rb") as f:
             try:
-                d = pickle.load(f)
+                return pickle.load(f)
             except UnicodeDecodeError:  # Python-2 pickles (original NOCS release)
                 f.seek(0)
-                d = pickle.load(f, encoding="latin1")
+                return pickle.load(f, encoding="latin1")
     except OSError as exc:
-        raise ResultsError(f"{path}: cannot read ({exc.strerror or exc})") from None
+        raise error(f"{path}: cannot read ({exc.strerror or exc})") from None
     except Exception as exc:  # any unpickling failure: truncated, not a pickle, missing class
-        raise ResultsError(f"{path}: not a readable pickle ({type(exc).__name__}: {exc})") from None
-    return validate_result(d, path)
+        raise error(f"{path}: not a readable pickle ({type(exc).__name__}: {exc})") from None
+
+
+def read_result(path) -> dict:
+    """Load and validate one results pkl (ResultsError naming the file if unreadable or malformed)."""
+    return validate_result(load_pickle(path), Path(path))
 
 
 def load_results_dir(directory) -> list[dict]:
