@@ -2,7 +2,8 @@
 
 synth (REAL275 + CAMERA25 layouts) -> build-prior (SPD's released priors, shipped in ivfc_tools/data, as GIVEPose
 uses them) -> render REAL275 train,
-CAMERA25 train and REAL275 test -> train (cpu-small) -> eval (trained and untrained rows).
+CAMERA25 train and REAL275 test -> train (cpu-small) -> eval on synth's 2D detections of REAL275 test and on GT
+boxes (test shards), each with trained and untrained rows, under the ``givepose`` protocol.
 
 Each step is exactly an ``ivfc`` command line (printed as it runs) and marks itself done in ``OUT/.done/``; a
 re-run skips finished steps and resumes an interrupted render or training, so Ctrl-C loses nothing.
@@ -59,8 +60,11 @@ def plan(out: Path, scale: str, seed: int, iters: int | None) -> list[Step]:
     if scale == "tiny":  # a handful of instances: batches must fit
         train += ["--batch-size", "4"]
     steps.append(Step("train", train, run, resume_flag="--resume"))
-    steps.append(Step("eval", ["eval", "--checkpoint", str(run), "--shards", str(shards / "real275-test"),
-                               "--out", str(ev), "--with-untrained"], ev))
+    steps.append(Step("eval", ["eval", "--checkpoint", str(run), "--dataset", "real275", "--root", str(data),
+                               "--split", "test", "--out", str(ev), "--with-untrained"], ev))
+    steps.append(Step("eval-gt-boxes", ["eval", "--checkpoint", str(run), "--shards", str(shards / "real275-test"),
+                                        "--out", str(out / "eval-gt-boxes"), "--with-untrained"],
+                      out / "eval-gt-boxes"))
     return steps
 
 
@@ -116,6 +120,7 @@ def demo(out: Path, scale: str, seed: int, iters: int | None, fresh: bool) -> No
     ev = out / "eval"
     click.echo("")
     click.echo((ev / "metrics.md").read_text())
+    click.echo((out / "eval-gt-boxes" / "metrics.md").read_text())
     (out / "demo.json").write_text(json.dumps({"seconds_total": total, "seconds_per_step": times,
                                                "scale": scale, "seed": seed}, indent=1) + "\n")
     click.echo(f"[demo] finished in {total / 60:.1f} min ({', '.join(f'{k} {v:.0f} s' for k, v in times.items())})")

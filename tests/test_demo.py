@@ -15,7 +15,7 @@ def test_demo_tiny_runs_every_stage_and_resumes(tmp_path):
     res = CliRunner().invoke(main, ["demo", "--out", str(out), "--scale", "tiny", "--iters", "20"])
     assert res.exit_code == 0, res.output
     steps = ["synth", "build-prior", "render-real275-train", "render-camera25-train", "render-real275-test",
-             "train", "eval"]
+             "train", "eval", "eval-gt-boxes"]
     assert sorted(p.name for p in (out / ".done").iterdir()) == sorted(steps)
 
     # every annotated test instance became one sample, and every test frame one NOCS results pkl
