@@ -30,10 +30,10 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from .. import conventions as cv
-from .data import ShardDataset, collate, is_symmetric
-from .geometry import rotation_error_deg
 from ..fsutil import write_json
 from . import detections as D
+from .data import ShardDataset, collate, is_symmetric
+from .geometry import rotation_error_deg
 from .metrics import DEFAULT_PROTOCOL, evaluate
 from .model import ModelConfig
 from .report import write_report
