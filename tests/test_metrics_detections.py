@@ -45,7 +45,7 @@ def test_detection_names_and_format_errors(tmp_path):
 @pytest.fixture(scope="module")
 def synth_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("dets") / "data"
-    r = CliRunner().invoke(main, ["synth", "--out", str(root), "--scale", "tiny", "--layouts", "real275"])
+    r = CliRunner().invoke(main, ["synth", "--out", str(root), "--scale", "tiny", "--layouts", "real275,wild6d"])
     assert r.exit_code == 0, r.output
     return root
 
@@ -73,11 +73,29 @@ def test_synth_writes_detections_where_givepose_looks(synth_data):
     assert 0 < n_true <= n_gt
 
 
-def test_eval_on_detections_end_to_end(synth_data, tmp_path):
-    train = write_shards(tmp_path / "train", 4, per_shard=4, seed=11, split="train")
-    run = T.train(T.TrainConfig(shards=train, out=str(tmp_path / "run"), preset="cpu-small", batch_size=4,
-                                workers=0, iters=1, log_every=1, warmup=1,
-                                model_overrides=dict(pose_channels=16, pose_fc=(64, 32))), progress=False)
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("detrun")
+    train = write_shards(root / "train", 4, per_shard=4, seed=11, split="train")
+    return T.train(T.TrainConfig(shards=train, out=str(root / "run"), preset="cpu-small", batch_size=4,
+                                 workers=0, iters=1, log_every=1, warmup=1,
+                                 model_overrides=dict(pose_channels=16, pose_fc=(64, 32))), progress=False)
+
+
+def test_wild6d_is_evaluated_on_its_annotation_masks(synth_data, run, tmp_path):
+    """As GIVEPose's Wild6D evaluator: every annotated object is a detection with its tight box and score 1."""
+    from ivfc_tools.train.evaluate import evaluate_detections
+    m = evaluate_detections(run, "wild6d", synth_data / "Wild6D", "test", tmp_path / "ev", progress=False)
+    results = load_results_dir(tmp_path / "ev" / "results")
+    assert results and m["detections"]["skipped"] == {"no_prior": 0, "empty_mask": 0, "degenerate_box": 0}
+    for x in results:
+        np.testing.assert_array_equal(x["pred_class_ids"], x["gt_class_ids"])
+        np.testing.assert_array_equal(x["pred_bboxes"], x["gt_bboxes"])
+        np.testing.assert_array_equal(x["pred_scores"], 1.0)
+    assert json.loads((tmp_path / "ev" / "eval.json").read_text())["detections_dir"] == "annotation masks"
+
+
+def test_eval_on_detections_end_to_end(synth_data, run, tmp_path):
     dets = tmp_path / "dets"
     shutil.copytree(synth_data / D.DETECTIONS_SUBDIR / "REAL275", dets)
     # spoil one frame's detections: an unknown class, an empty mask, a degenerate box (all three skipped)

@@ -2,13 +2,16 @@
 
 Detection files (one per frame, as GIVEPose ``evaluation/load_data_eval.py`` reads them from
 ``<root>/detection_dualposenet/data/segmentation_results/{REAL275,CAMERA25}/``): ``results_test_<scene>_<id>.pkl``
-(REAL275) or ``results_val_<scene>_<id>.pkl`` (CAMERA25), for Wild6D ``results_test_<frame path, '/' -> '_'>.pkl``;
-a dict with (N detections)
+(REAL275) or ``results_val_<scene>_<id>.pkl`` (CAMERA25); a dict with (N detections)
 
 * ``pred_class_ids`` (N,) int, NOCS class ids 1..6
 * ``pred_bboxes`` (N, 4) int, [y1, x1, y2, x2] (x2, y2 exclusive)
 * ``pred_scores`` (N,) float
 * ``pred_masks`` (H, W, N) bool
+
+Wild6D has no released detections: GIVEPose ``evaluation/load_data_eval_wild.py`` uses each annotated object's
+mask, its tight box and score 1, which :func:`mask_detections` builds (a ``--detections`` folder of
+``results_test_<frame path, '/' -> '_'>.pkl`` files may be given instead).
 
 Crop (as the reference at test time): centre = box centre, side = 1.5 max(w, h) clipped to max(H, W), nearest
 resampling of the RGB to the network's input size (continuous pixel convention of ``render/crop.py``).
@@ -33,7 +36,7 @@ from .data import BBOX_PAD, IMAGENET_MEAN, IMAGENET_STD
 from .results import load_pickle
 
 DETECTIONS_SUBDIR = "detection_dualposenet/data/segmentation_results"
-DETECTION_FOLDERS = {"real275": "REAL275", "camera25": "CAMERA25", "wild6d": "Wild6D"}
+DETECTION_FOLDERS = {"real275": "REAL275", "camera25": "CAMERA25"}
 FILE_PREFIX = {"real275": "results_test", "camera25": "results_val", "wild6d": "results_test"}
 SKIP_REASONS = ("no_prior", "empty_mask", "degenerate_box")
 
@@ -42,9 +45,10 @@ class DetectionError(IvfcError, ValueError):
     """A detections file that is missing, unreadable or not in the segmentation-results format (names the file)."""
 
 
-def default_dir(dataset: str, root) -> Path:
-    """Where GIVEPose's evaluator looks for the detections of ``dataset`` under the dataset root."""
-    return Path(root) / DETECTIONS_SUBDIR / DETECTION_FOLDERS[dataset]
+def default_dir(dataset: str, root) -> Path | None:
+    """Where GIVEPose's evaluator looks for the detections of ``dataset`` under the dataset root (None: Wild6D,
+    evaluated on its annotation masks)."""
+    return Path(root) / DETECTIONS_SUBDIR / DETECTION_FOLDERS[dataset] if dataset in DETECTION_FOLDERS else None
 
 
 def detection_name(dataset: str, frame: str) -> str:
@@ -81,6 +85,19 @@ def read_detections(path, image_hw: tuple[int, int]) -> dict:
     if not path.is_file():
         raise DetectionError(f"{path}: missing detections file")
     return validate_detections(load_pickle(path, DetectionError), path, image_hw)
+
+
+def mask_detections(frame) -> dict:
+    """Detections dict of a frame from its annotated instances: instance mask, tight box, score 1 (Wild6D)."""
+    from ..datasets.io import read_mask
+
+    ids = read_mask(frame.mask_path, frame.mask_kind)
+    inst = sorted(frame.instances, key=lambda i: i.index)
+    n = len(inst)
+    return {"pred_class_ids": np.array([i.class_id for i in inst], dtype=np.int64).reshape(n),
+            "pred_bboxes": np.array([cv.bbox_xyxy_to_yxyx(i.bbox_xyxy) for i in inst], np.float64).reshape(n, 4),
+            "pred_scores": np.ones(n),
+            "pred_masks": np.stack([ids == i.instance_id for i in inst], -1) if n else np.zeros((*ids.shape, 0), bool)}
 
 
 def eval_crop(bbox_yxyx, image_hw: tuple[int, int]) -> CropBox | None:

@@ -197,7 +197,8 @@ def evaluate_checkpoint(checkpoint, shards, out, untrained: bool = False, batch_
 @torch.no_grad()
 def predict_detections(model, ds, det_dir, dataset: str, mean_sizes: dict, device, batch_size: int = 32,
                        progress: bool = True) -> tuple[dict[str, dict], dict]:
-    """Per frame of the split (frame key -> NOCS results dict) from its detections file; skipped counts."""
+    """Per frame of the split (frame key -> NOCS results dict) from its detections file (``det_dir`` None: from
+    the annotation masks, :func:`detections.mask_detections`); skipped counts."""
     from ..datasets.io import read_color
 
     model.eval()
@@ -205,7 +206,11 @@ def predict_detections(model, ds, det_dir, dataset: str, mean_sizes: dict, devic
     skipped = {r: 0 for r in D.SKIP_REASONS}
     out, n_det = {}, 0
     for frame in tqdm(ds.frames(), total=len(ds), desc="eval (detections)", unit="frame", disable=not progress):
-        dets = D.read_detections(Path(det_dir) / D.detection_name(dataset, frame.frame), (frame.height, frame.width))
+        if det_dir is None:
+            dets = D.mask_detections(frame)
+        else:
+            dets = D.read_detections(Path(det_dir) / D.detection_name(dataset, frame.frame),
+                                     (frame.height, frame.width))
         n_det += len(dets["pred_class_ids"])
         rgb = read_color(frame.color_path)
         keep, inputs = D.frame_inputs(frame, rgb, dets, mean_sizes, cfg.input_size, cfg.map_size, skipped)
@@ -226,7 +231,7 @@ def evaluate_detections(checkpoint, dataset: str, root, split: str, out, detecti
                         with_untrained: bool = False, batch_size: int = 32, device=None, progress: bool = True,
                         protocol: str = DEFAULT_PROTOCOL, rows: dict | None = None) -> dict:
     """Predict every detection of a dataset split (``detections``: the folder of detection pkls, default where
-    GIVEPose looks under ``root``), write OUT/results/results_<frame key>.pkl, the report and OUT/eval.json
+    GIVEPose looks under ``root``; Wild6D: the annotation masks, as GIVEPose), write OUT/results/results_<frame key>.pkl, the report and OUT/eval.json
     (counts of detections and of skipped ones by reason). Returns the metrics dict."""
     from ..datasets import open_dataset
 
@@ -235,7 +240,7 @@ def evaluate_detections(checkpoint, dataset: str, root, split: str, out, detecti
                                  batch_size=batch_size, device=device, progress=progress, protocol=protocol)
         rows = {"untrained": mu, **(rows or {})}
     det_dir = Path(detections) if detections else D.default_dir(dataset, root)
-    if not det_dir.is_dir():
+    if det_dir is not None and not det_dir.is_dir():
         raise D.DetectionError(f"{det_dir}: no detections folder")
     device = pick_device(device)
     model, config = load_model(checkpoint, untrained, device)
@@ -256,7 +261,8 @@ def evaluate_detections(checkpoint, dataset: str, root, split: str, out, detecti
                                rows=rows, name=what, protocol=protocol)
     metrics["detections"] = counts
     write_json(out / "eval.json", {"checkpoint": str(checkpoint), "dataset": dataset, "root": str(root),
-                                    "split": split, "detections_dir": str(det_dir), "untrained": untrained,
+                                    "split": split, "untrained": untrained,
+                                    "detections_dir": str(det_dir) if det_dir else "annotation masks",
                                     "frames": len(per_frame), **counts, "input": "detections",
                                     "protocol": protocol, "note": DETECTIONS_NOTE})
     return metrics
