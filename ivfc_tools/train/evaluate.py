@@ -230,9 +230,11 @@ def predict_detections(model, ds, det_dir, dataset: str, mean_sizes: dict, devic
 def evaluate_detections(checkpoint, dataset: str, root, split: str, out, detections=None, untrained: bool = False,
                         with_untrained: bool = False, batch_size: int = 32, device=None, progress: bool = True,
                         protocol: str = DEFAULT_PROTOCOL, rows: dict | None = None) -> dict:
-    """Predict every detection of a dataset split (``detections``: the folder of detection pkls, default where
-    GIVEPose looks under ``root``; Wild6D: the annotation masks, as GIVEPose), write OUT/results/results_<frame key>.pkl, the report and OUT/eval.json
-    (counts of detections and of skipped ones by reason). Returns the metrics dict."""
+    """Predict every detection of a dataset split and write OUT/results/results_<frame key>.pkl, the report and
+    OUT/eval.json (counts of detections and of skipped ones by reason). Returns the metrics dict.
+
+    detections : folder of detection pkls; default where GIVEPose looks under ``root`` (Wild6D: the annotation
+    masks, as GIVEPose). Frames the dataset reader drops (filters, broken files) are not evaluated."""
     from ..datasets import open_dataset
 
     if with_untrained and not untrained:
