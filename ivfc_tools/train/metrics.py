@@ -44,8 +44,8 @@ N_SYM_ROTATIONS = 20
 PROTOCOLS: tuple[str, ...] = ("givepose", "nocs")
 DEFAULT_PROTOCOL = "givepose"
 PROTOCOL_TITLES = {
-    "givepose": "GIVEPose/LaPose protocol (all GTs in the pose APs)",
-    "nocs": "NOCS/SPD protocol (pose APs over GTs matched at IoU 0.1)",
+    "givepose": "GIVEPose/LaPose evaluator, every GT counts in the pose APs",
+    "nocs": "NOCS/SPD evaluator, pose APs over the GTs matched at IoU 0.1",
 }
 IOU_THRESHOLDS = np.arange(101) / 100
 """IoU thresholds of the AP-vs-IoU curve, i / 100 as the reference (contains 0.1, the pose-matching threshold)."""
