@@ -48,7 +48,7 @@ def markdown(metrics: dict, title: str = "ivfc evaluation", name: str = "ours",
     counts = metrics.get("counts", {})
     lines = [f"# {title}", ""]
     if metrics.get("protocol"):
-        lines += [f"Protocol: `{metrics['protocol']}` : {PROTOCOL_TITLES[metrics['protocol']]}.", ""]
+        lines += [f"Protocol: `{metrics['protocol']}`, {PROTOCOL_TITLES[metrics['protocol']]}.", ""]
     if counts:
         pc = counts.get("per_class", {})
         gts = ", ".join(f"{c} {v['gt']}" for c, v in pc.items() if v["gt"])
