@@ -91,24 +91,31 @@ def validate_result(d, path="<result>") -> dict:
     return out
 
 
-def read_result(path) -> dict:
-    """Load and validate one results pkl (ResultsError naming the file if unreadable or malformed; only plain
-    data is unpickled, any other global raises :class:`~ivfc_tools.safeload.UnsafePickleError`)."""
+def load_pickle(path, error=None):
+    """The object in a pickle file (Python-2 pickles of the NOCS release as latin1). The one place results and
+    detection pkls are unpickled; only plain data is admitted (:mod:`ivfc_tools.safeload`: any other global raises
+    :class:`~ivfc_tools.safeload.UnsafePickleError`); ``error`` (default ResultsError) is raised
+    ``"<path>: <problem>"``."""
+    error = error or ResultsError
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
-        raise ResultsError(f"{path}: cannot read ({exc.strerror or exc})") from None
+        raise error(f"{path}: cannot read ({exc.strerror or exc})") from None
     try:
         try:
-            d = loads(data, path, encoding="ASCII")
+            return loads(data, path, encoding="ASCII")
         except UnicodeDecodeError:  # Python-2 pickles (original NOCS release)
-            d = loads(data, path, encoding="latin1")
+            return loads(data, path, encoding="latin1")
     except UnsafePickleError:
         raise
     except Exception as exc:  # any unpickling failure: truncated, not a pickle
-        raise ResultsError(f"{path}: not a readable pickle ({type(exc).__name__}: {exc})") from None
-    return validate_result(d, path)
+        raise error(f"{path}: not a readable pickle ({type(exc).__name__}: {exc})") from None
+
+
+def read_result(path) -> dict:
+    """Load and validate one results pkl (ResultsError naming the file if unreadable or malformed)."""
+    return validate_result(load_pickle(path), Path(path))
 
 
 def load_results_dir(directory) -> list[dict]:
