@@ -26,7 +26,7 @@ from tqdm import tqdm
 from ..errors import IvfcError
 from ..conventions import CATEGORIES
 from ..meshio import farthest_point_sampling, file_sha256
-from . import chamfer, consensus, loading, report
+from . import chamfer, consensus, loading, report, topology
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
 MUG_FRAMES = ("nocs", "spd")
@@ -36,6 +36,30 @@ DEFAULT_EPOCHS = {"spd-ae": 100, "chamfer-mean": 300}
 
 class BuildError(IvfcError, ValueError):
     """A bad input that stops the build; one line naming the file or option."""
+
+
+class PriorCheckError(BuildError):
+    """Consensus meshes that miss their expected topology or the fidelity tolerance, or requested categories
+    without a prior; raised after every category was written. ``manifest`` is the written manifest."""
+
+    def __init__(self, message: str, manifest: dict):
+        super().__init__(message)
+        self.manifest = manifest
+
+
+DEGENERATE_CHAMFER = 0.002
+"""Priors of two categories closer than this (symmetric mean Chamfer, NOCS units) are rejected as degenerate."""
+
+
+def check_distinct(priors: dict[str, np.ndarray], threshold: float = DEGENERATE_CHAMFER) -> None:
+    """BuildError naming the first pair of categories whose priors (n, 3) are closer than ``threshold``."""
+    cats = sorted(priors)
+    for i, a in enumerate(cats):
+        for b in cats[i + 1:]:
+            d = chamfer.chamfer_distance(priors[a], priors[b])
+            if d < threshold:
+                raise BuildError(f"degenerate priors: {a} and {b} are {d:.5f} apart (Chamfer < {threshold}); "
+                                 "the method did not separate the categories (train longer or check the inputs)")
 
 
 def load_spd_file(path, n_points: int = 1024) -> dict[str, np.ndarray]:
@@ -125,7 +149,7 @@ def _swap_in(tmp: Path, final: Path) -> None:
 def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: dict, depth: int, recon: str,
                    seed: int) -> dict:
     """Consensus + all files of one category; returns its report dict."""
-    mesh, cinfo = consensus.build_consensus(prior, depth=depth, recon=recon)
+    mesh, cinfo = consensus.build_consensus(prior, depth=depth, recon=recon, category=category)
     tmp = out / f".{category}.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -135,6 +159,9 @@ def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: di
     _write_obj(tmp / "consensus.obj", mesh)
     rep = {"category": category, **info, "consensus": cinfo,
            **report.mesh_report(mesh, prior, clouds if clouds is not None and len(clouds) else None, seed=seed)}
+    rep["topology"] = {**topology.genus(mesh), "expected": topology.EXPECTED_TOPOLOGY.get(category)}
+    rep["fidelity"] = topology.fidelity(mesh, prior, seed=seed)
+    rep["failures"] = topology.check(category, rep["topology"], rep["fidelity"])
     (tmp / "report.json").write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
     report.save_preview(tmp / "preview.png", mesh, prior, title=f"{category}: {info.get('method', '')}")
     _swap_in(tmp, out / category)
@@ -145,8 +172,12 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                  spd_file=None, n_points: int = 1024, poisson_depth: int = 8, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
                  ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
-                 ae_width: float = 1.0) -> dict:
-    """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written)."""
+                 ae_width: float = 1.0, allow_topology: bool = False) -> dict:
+    """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written).
+
+    Raises :class:`PriorCheckError` after writing every category (and the manifest) when a consensus mesh fails
+    :func:`ivfc_tools.prior.topology.check` (unless ``allow_topology``: the failures stay in the reports) or a
+    requested category has no usable mesh."""
     if method not in METHODS:
         raise BuildError(f"--method: unknown {method!r} (expected {', '.join(METHODS)})")
     if mug_frame not in MUG_FRAMES:
@@ -218,6 +249,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         os.replace(tmp, out / "spd_ae.pt")
         extra["final_loss"] = losses[-1] if losses else None
 
+    check_distinct(priors)
     reports = {}
     for c in tqdm(list(priors), desc="consensus", disable=not progress, unit="category"):
         cc = clouds.get(c)
@@ -242,6 +274,15 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         "categories": {c: {"instances_used": len(reports[c]["instances_used"]),
                            "instances_skipped": len(reports[c]["instances_skipped"]),
                            "watertight": reports[c]["watertight"], "manifold": reports[c]["manifold"],
+                           "genus": reports[c]["topology"]["genus"],
+                           "components": reports[c]["topology"]["components"],
+                           "holes": reports[c]["fidelity"]["holes"]["count"],
+                           "prior_to_mesh_mean": reports[c]["fidelity"]["prior_to_mesh_mean"],
+                           "prior_to_mesh_p95": reports[c]["fidelity"]["prior_to_mesh_p95"],
+                           "prior_to_mesh_max": reports[c]["fidelity"]["prior_to_mesh_max"],
+                           "prior_within_tol": reports[c]["fidelity"]["prior_within_tol"],
+                           "mesh_area_within_tol": reports[c]["fidelity"]["mesh_area_within_tol"],
+                           "failures": reports[c]["failures"],
                            "files": {f: file_sha256(out / c / f) for f in
                                      ("prior_points.npy", "consensus.ply", "consensus.obj", "report.json",
                                       "preview.png")}} for c in reports},
@@ -251,4 +292,13 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
     tmp = out / ".manifest.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, out / "manifest.json")
+    failed = [c for c in reports if reports[c]["failures"]]
+    problems = []
+    if failed and not allow_topology:
+        problems.append("failed topology/fidelity check: " + "; ".join(
+            f"{c}: {', '.join(reports[c]['failures'])}" for c in failed) + " (--allow-topology accepts them)")
+    if missing:
+        problems.append(f"no usable meshes: {', '.join(missing)}")
+    if problems:
+        raise PriorCheckError(f"{out}: " + "; ".join(problems), manifest)
     return manifest

@@ -38,27 +38,54 @@ from ..meshio import MeshError
                    "(mug_meta: origin on the body axis). nocs: re-centre it to the NOCS bbox frame (bbox centre "
                    "at 0, diagonal 1, like every NOCS model, so IVFC maps share the NOCS mug pose); spd: keep it "
                    "as SPD ships it (pair it with mug_meta-transformed poses). import-spd only.")
+@click.option("--allow-topology", is_flag=True, default=False,
+              help="Accept consensus meshes that miss their expected topology or the fidelity tolerance (a warning "
+                   "instead of exit 1).")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
 def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_depth, recon, epochs, ae_lr,
-                ae_width, seed, mug_frame, out):
+                ae_width, seed, mug_frame, allow_topology, out):
     """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
-    OUT/manifest.json. Unusable meshes are skipped and listed in report.json.
+    OUT/manifest.json. Unusable meshes are skipped and listed in report.json. Each consensus mesh is checked
+    against its category's expected topology and the fidelity tolerance; a failure exits 1 (after writing all
+    categories) unless --allow-topology.
     """
-    from .build import BuildError, build_priors
+    from .build import BuildError, PriorCheckError, build_priors
 
     cats = tuple(c.strip() for c in categories.split(",") if c.strip())
     try:
         manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=cats,
                                 spd_file=spd_file, n_points=n_points, poisson_depth=poisson_depth, recon=recon,
-                                epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width)
+                                epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width,
+                                allow_topology=allow_topology)
+        failure = None
+    except PriorCheckError as e:
+        manifest, failure = e.manifest, e
     except (BuildError, MeshError, OSError) as e:
         raise click.ClickException(" ".join(str(e).split())) from None
     if not manifest["categories"]:
         raise click.ClickException(f"{meshes}: no category has a usable mesh")
+    click.echo(check_table(manifest))
     for c, r in manifest["categories"].items():
-        click.echo(f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
-                   f"watertight={r['watertight']} manifold={r['manifold']}")
-    if manifest["categories_without_prior"]:
-        click.echo(f"no usable meshes: {', '.join(manifest['categories_without_prior'])}", err=True)
+        if r["failures"] and allow_topology:
+            click.echo(f"Warning: {c}: accepted by --allow-topology: {', '.join(r['failures'])}", err=True)
+    if failure is not None:
+        raise click.ClickException(" ".join(str(failure).split()))
+
+
+def check_table(manifest: dict) -> str:
+    """Console table: per category instances, genus (expected), components, holes, prior->mesh distances,
+    coverage and the check's result."""
+    from .topology import EXPECTED_TOPOLOGY
+
+    rows = [f"{'category':8} {'used':>4} {'skip':>4} {'genus':>9} {'comp':>4} {'holes':>5} {'mean':>7} "
+            f"{'p95':>7} {'max':>7} {'cover':>6} {'area':>6}  check"]
+    for c, r in manifest["categories"].items():
+        exp = EXPECTED_TOPOLOGY.get(c, {}).get("genus")
+        rows.append(f"{c:8} {r['instances_used']:>4} {r['instances_skipped']:>4} "
+                    f"{str(r['genus']) + ' (' + ('?' if exp is None else str(exp)) + ')':>9} {r['components']:>4} "
+                    f"{r['holes']:>5} {r['prior_to_mesh_mean']:7.4f} {r['prior_to_mesh_p95']:7.4f} "
+                    f"{r['prior_to_mesh_max']:7.4f} {r['prior_within_tol']:6.1%} {r['mesh_area_within_tol']:6.1%}  "
+                    + ("ok" if not r["failures"] else "FAIL: " + ", ".join(r["failures"])))
+    return "\n".join(rows)

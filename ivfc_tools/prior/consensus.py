@@ -12,9 +12,10 @@ import open3d as o3d
 import trimesh
 
 RECONSTRUCTORS = ("open3d", "pymeshlab")
-CLOSING_RADII = (0.03, 0.025, 0.02)
-"""Closing radii tried in order (largest = smoothest) until the mesh is watertight, manifold and within
-``max_dist`` of the prior points."""
+CLOSING_RADII = (0.03, 0.04, 0.025, 0.05, 0.02)
+"""Closing radii tried in order until the mesh is watertight, manifold, has its category's expected topology and
+meets the fidelity tolerances (:func:`ivfc_tools.prior.topology.check`): a larger radius bridges wider gaps
+between sparse points (fewer spurious tunnels), a smaller one follows the points more closely."""
 
 
 def closest_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -73,7 +74,7 @@ def trim_and_clean(vertices, faces, density, points, density_quantile: float = 0
     n_comp = int(labels.max()) + 1 if len(labels) else 0
     thresh = float(np.quantile(dens, density_quantile)) if len(dens) else 0.0
     keep_faces = np.ones(len(f), dtype=bool)
-    dropped = 0
+    dropped = []
     if n_comp > 1:
         sizes = np.bincount(labels, minlength=n_comp)
         lo_corner = np.array([v[f[labels == i]].min((0, 1)) for i in range(n_comp)])
@@ -90,7 +91,8 @@ def trim_and_clean(vertices, faces, density, points, density_quantile: float = 0
             if share[i] >= min_share and np.median(dens[np.unique(f[sel])]) > thresh and c.is_watertight:
                 keep_faces |= sel
             else:
-                dropped += 1
+                dropped.append({"faces": int(sel.sum()), "area": round(float(c.area), 6),
+                                "point_share": round(float(share[i]), 6)})
     out = trimesh.Trimesh(v, f[keep_faces], process=False)
     out.merge_vertices(digits_vertex=10)
     out.update_faces(out.unique_faces())
@@ -104,7 +106,8 @@ def trim_and_clean(vertices, faces, density, points, density_quantile: float = 0
         out.invert()
     out = trimesh.Trimesh(np.ascontiguousarray(out.vertices, dtype=np.float64),
                           np.ascontiguousarray(out.faces, dtype=np.int64), process=False)
-    return out, {"components_kept": n_comp - dropped, "components_dropped": dropped, "density_threshold": thresh}
+    return out, {"components_kept": n_comp - len(dropped), "components_dropped": dropped,
+                 "density_threshold": thresh}
 
 
 def decimate(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
@@ -145,7 +148,8 @@ def is_manifold(mesh: trimesh.Trimesh) -> bool:
     return bool(n_fans == len(np.unique(f)))
 
 
-def build_consensus(points: np.ndarray, depth: int = 8, recon: str = "open3d", radii=CLOSING_RADII,
+def build_consensus(points: np.ndarray, depth: int = 8, recon: str = "open3d", category: str | None = None,
+                    radii=CLOSING_RADII,
                     delta: float = 0.0045, grid: float = 0.004, taubin: int = 10, max_dist: float = 0.01,
                     n_samples: int = 20000, max_faces: int = 60000) -> tuple[trimesh.Trimesh, dict]:
     """Prior points (n, 3) NOCS -> watertight consensus Trimesh (NOCS) and an info dict.
@@ -153,17 +157,19 @@ def build_consensus(points: np.ndarray, depth: int = 8, recon: str = "open3d", r
     Closed solid of the points (:mod:`solid`: closing radius r from ``radii``, skin ``delta``, grid spacing
     ``grid``) -> ``n_samples`` oriented surface points (normals = field gradient, outward) -> screened
     Poisson (``depth``) -> component trimming -> quadric decimation to <= ``max_faces`` -> ``taubin`` Taubin
-    smoothing iterations. The first r whose
-    mesh is watertight, manifold and has mean prior->mesh distance <= ``max_dist`` wins; otherwise the
-    watertight+manifold one with the smallest distance (else the last).
+    smoothing iterations. The first r whose mesh is watertight, manifold and passes
+    :func:`ivfc_tools.prior.topology.check` for ``category`` (tolerance ``max_dist``) wins; otherwise the closed one
+    with the expected topology, then the closed one, with the smallest mean distance. The info dict holds every
+    attempt's topology and failures (``attempts``).
     """
     if recon not in RECONSTRUCTORS:
         raise ValueError(f"unknown reconstructor {recon!r} (expected one of {', '.join(RECONSTRUCTORS)})")
-    from . import solid
+    from . import solid, topology
 
     pts = np.asarray(points, dtype=np.float64)
     fn = poisson_open3d if recon == "open3d" else poisson_pymeshlab
     best = None
+    attempts = []
     for attempt, r in enumerate(radii):
         field = solid.closing_field(pts, r=r, delta=delta, h=grid)
         q, n = solid.surface_samples(field, max_points=n_samples)
@@ -180,13 +186,20 @@ def build_consensus(points: np.ndarray, depth: int = 8, recon: str = "open3d", r
             if taubin:
                 trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=0.53, iterations=taubin)
             ok = bool(mesh.is_watertight and is_manifold(mesh))
-        dist = float(closest_surface(mesh, pts)[0].mean())
+        topo = topology.genus(mesh)
+        fid = topology.fidelity(mesh, pts, tol=max_dist)
+        fails = ([] if ok else ["not a closed manifold"]) + topology.check(category, topo, fid, tol=max_dist)
+        dist = fid["prior_to_mesh_mean"]
         info["prior_to_mesh_mean"] = dist
-        key = (ok, ok and dist <= max_dist, -dist if ok else 0.0)
+        attempts.append({"closing_radius": r, "genus": topo["genus"], "components": topo["components"],
+                         "prior_to_mesh_mean": round(dist, 6), "failures": fails})
+        topo_ok = ok and not any(x.startswith(("genus", "components")) for x in fails)
+        key = (ok, topo_ok, not fails, -dist if ok else 0.0)
         if best is None or key > best[0]:
             best = (key, mesh, info)
-        if ok and dist <= max_dist:
+        if not fails:
             break
     if best is None:
         raise ValueError("Poisson reconstruction produced no faces")
+    best[2]["attempts"] = attempts
     return best[1], best[2]
