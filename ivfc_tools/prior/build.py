@@ -172,7 +172,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                  spd_file=None, n_points: int = 1024, poisson_depth: int = 8, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
                  ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
-                 ae_width: float = 1.0, allow_topology: bool = False) -> dict:
+                 ae_width: float = 1.0, allow_topology: bool = False, category_map=None) -> dict:
     """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written).
 
     Raises :class:`PriorCheckError` after writing every category (and the manifest) when a consensus mesh fails
@@ -201,8 +201,15 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         meshes = Path(meshes)
         if not meshes.is_dir():
             raise BuildError(f"{meshes}: --meshes is not a directory")
-        resolved, found = loading.discover(meshes, layout, categories)
-        inputs["meshes"] = {"dir": str(meshes), "layout": resolved}
+        try:
+            cmap = loading.load_category_map(category_map) if category_map else None
+        except ValueError as e:
+            raise BuildError(str(e)) from None
+        unassigned: list = []
+        resolved, found = loading.discover(meshes, layout, categories, cmap, unassigned)
+        inputs["meshes"] = {"dir": str(meshes), "layout": resolved, "unassigned": unassigned,
+                            **({"category_map": {"path": str(category_map), "sha256": file_sha256(category_map)}}
+                               if category_map else {})}
         for c in tqdm(categories, desc="load meshes", disable=not progress, unit="category"):
             clouds[c] = loading.load_category(c, found[c], meshes, seed=seed, n_points=n_points)
         inputs["meshes"]["files"] = {c: {os.path.relpath(p, meshes): file_sha256(p) for p in clouds[c].used}

@@ -38,12 +38,14 @@ from ..meshio import MeshError
                    "(mug_meta: origin on the body axis). nocs: re-centre it to the NOCS bbox frame (bbox centre "
                    "at 0, diagonal 1, like every NOCS model, so IVFC maps share the NOCS mug pose); spd: keep it "
                    "as SPD ships it (pair it with mug_meta-transformed poses). import-spd only.")
+@click.option("--category-map", type=click.Path(dir_okay=False, path_type=str), default=None,
+              help="JSON {model name: category} for nocs-real models whose name does not start with a category.")
 @click.option("--allow-topology", is_flag=True, default=False,
               help="Accept consensus meshes that miss their expected topology or the fidelity tolerance (a warning "
                    "instead of exit 1).")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
 def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_depth, recon, epochs, ae_lr,
-                ae_width, seed, mug_frame, allow_topology, out):
+                ae_width, seed, mug_frame, category_map, allow_topology, out):
     """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
@@ -58,7 +60,7 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
         manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=cats,
                                 spd_file=spd_file, n_points=n_points, poisson_depth=poisson_depth, recon=recon,
                                 epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width,
-                                allow_topology=allow_topology)
+                                allow_topology=allow_topology, category_map=category_map)
         failure = None
     except PriorCheckError as e:
         manifest, failure = e.manifest, e

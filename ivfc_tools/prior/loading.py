@@ -4,12 +4,17 @@ Layouts (``--layout``):
 * ``shapenet``     ShapeNetCore ``<dir>/<synset>/<id>/models/model_normalized.obj`` (normalized at load)
 * ``nocs-camera``  NOCS CAMERA ``<dir>[/obj_models]/train/<synset>/<id>/model.obj`` (z-flipped at load);
                    without a ``train`` folder ``<dir>/<synset>/<id>/model.obj``
-* ``nocs-real``    NOCS Real ``<dir>[/obj_models]/real_train/<category>_*.obj`` + ``<name>.txt`` extents
+* ``nocs-real``    NOCS Real ``<dir>[/obj_models]/real_train/<name>.obj`` + ``<name>.txt`` extents; the category
+                   is the model name's leading letters when they name a category (NOCS's real model names:
+                   ``bottle3_scene5_norm``, ``mug2_scene3_norm``, ``can_arizona_tea_norm``), or
+                   ``--category-map``'s entry
 * ``flat``         ``<dir>/<category>/*.{obj,ply,off,stl,glb,gltf}`` (normalized at load)
 * ``auto``         the first of the above that finds any file
 """
 from __future__ import annotations
 
+import json
+import re
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,15 +46,45 @@ def _root(base: Path, sub: str) -> Path:
     return base
 
 
-def discover(meshes: Path, layout: str, categories=CATEGORIES) -> tuple[str, dict[str, list[tuple[Path, str]]]]:
-    """Model files per category: (resolved layout, {category: [(path, meshio kind), ...]} sorted by path)."""
+def load_category_map(path) -> dict[str, str]:
+    """``--category-map`` JSON ``{model name (file stem): category}``; ValueError naming the file and entry."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{p}: not a readable JSON object ({type(e).__name__})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: expected a JSON object {{model name: category}}")
+    for k, v in data.items():
+        if v not in CATEGORIES:
+            raise ValueError(f"{p}: {k}: unknown category {v!r} (expected one of {','.join(CATEGORIES)})")
+    return data
+
+
+def real_model_category(name: str, category_map: dict | None = None) -> str | None:
+    """Category of a NOCS real model named ``name`` (file stem): the map's entry, else the leading letters
+    before any digits or "_" when they are a category name (``mug2_scene3_norm`` -> mug), else None."""
+    if category_map and name in category_map:
+        return category_map[name]
+    m = re.match(r"[a-z]+", name.lower())
+    return m.group(0) if m and m.group(0) in CATEGORIES else None
+
+
+def discover(meshes: Path, layout: str, categories=CATEGORIES, category_map: dict | None = None,
+             unassigned: list | None = None) -> tuple[str, dict[str, list[tuple[Path, str]]]]:
+    """Model files per category: (resolved layout, {category: [(path, meshio kind), ...]} sorted by path).
+
+    nocs-real models whose category is unknown are appended to ``unassigned`` as {"path", "reason"}."""
     meshes = Path(meshes)
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}")
     if layout == "auto":
         for cand in LAYOUTS[1:]:
-            found = discover(meshes, cand, categories)[1]
+            skipped: list = []
+            found = discover(meshes, cand, categories, category_map, skipped)[1]
             if any(found.values()):
+                if unassigned is not None:
+                    unassigned.extend(skipped)
                 return cand, found
         return "auto", {c: [] for c in categories}
     out: dict[str, list] = {c: [] for c in categories}
@@ -63,9 +98,12 @@ def discover(meshes: Path, layout: str, categories=CATEGORIES) -> tuple[str, dic
     elif layout == "nocs-real":
         root = _root(meshes, "real_train")
         for p in sorted(root.glob("*.obj")):
-            cat = p.stem.split("_")[0]
+            cat = real_model_category(p.stem, category_map)
             if cat in out:
                 out[cat].append((p, "real"))
+            elif unassigned is not None:
+                unassigned.append({"path": str(p), "reason": f"category {cat} not requested" if cat else
+                                   "unknown category (name has no category prefix; add it to --category-map)"})
     elif layout == "flat":
         for c in categories:
             d = meshes / c
