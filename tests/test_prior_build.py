@@ -114,7 +114,7 @@ def spd_priors(tmp_path_factory):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="camera (genus 0 only at closing radii whose mesh is > 0.01 from the "
+@pytest.mark.xfail(strict=True, reason="camera (genus 18; genus 0 only at closing radii whose mesh is > 0.01 from the "
                    "points) and mug (genus 2) do not pass yet")
 def test_import_spd_all_six_pass_the_check(spd_priors):
     man = store.load_manifest(spd_priors)

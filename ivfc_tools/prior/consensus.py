@@ -159,7 +159,8 @@ def build_consensus(points: np.ndarray, depth: int = 8, recon: str = "open3d", c
     Poisson (``depth``) -> component trimming -> quadric decimation to <= ``max_faces`` -> ``taubin`` Taubin
     smoothing iterations. The first r whose mesh is watertight, manifold and passes
     :func:`ivfc_tools.prior.topology.check` for ``category`` (tolerance ``max_dist``) wins; otherwise the closed one
-    with the expected topology, then the closed one, with the smallest mean distance. The info dict holds every
+    within the tolerances, then the one with the expected topology or the
+    genus nearest to it, then the one with the smallest mean distance. The info dict holds every
     attempt's topology and failures (``attempts``).
     """
     if recon not in RECONSTRUCTORS:
@@ -194,7 +195,10 @@ def build_consensus(points: np.ndarray, depth: int = 8, recon: str = "open3d", c
         attempts.append({"closing_radius": r, "genus": topo["genus"], "components": topo["components"],
                          "prior_to_mesh_mean": round(dist, 6), "failures": fails})
         topo_ok = ok and not any(x.startswith(("genus", "components")) for x in fails)
-        key = (ok, topo_ok, not fails, -dist if ok else 0.0)
+        tol_ok = ok and not any(x.startswith(("prior->mesh", f"{fid['prior_within_tol']:.1%}")) for x in fails)
+        exp = topology.EXPECTED_TOPOLOGY.get(category, {}).get("genus")
+        off = abs(topo["genus"] - exp) if exp is not None else 0
+        key = (ok, tol_ok, topo_ok, -off, -dist if ok else 0.0)
         if best is None or key > best[0]:
             best = (key, mesh, info)
         if not fails:
