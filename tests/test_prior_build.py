@@ -94,7 +94,7 @@ def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
         make_shape("can", rng).mesh.export(meshes / "can" / f"c{i}.obj")
     out = tmp_path / "P"
     build_priors(out, method="spd-ae", meshes=meshes, categories=("can",), epochs=40, progress=False, poisson_depth=6,
-                 ae_n_in=256, ae_lr=1e-3, ae_batch=3, ae_emb=32, ae_width=0.125)
+                 ae_n_in=256, ae_lr=1e-3, ae_batch=3, ae_emb=32, ae_width=0.125, allow_topology=True)
     ck = torch.load(out / "spd_ae.pt")
     assert ck["categories"] == ["can"] and ck["losses"][-1] < ck["losses"][0]
     rep = json.loads((out / "can" / "report.json").read_text())
@@ -102,6 +102,9 @@ def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
     assert prior.shape == (1024, 3) and prior.dtype == np.float32 and len(rep["instances_used"]) == 3
     man = store.load_manifest(out)
     assert man["params"]["ae_width"] == 0.125 and man["method"] == "spd-ae"
+    # the tiny AE's noisy prior is accepted by allow_topology; its check result is recorded either way
+    assert man["categories"]["can"]["failures"] == rep["failures"]
+    assert rep["topology"]["genus"] == man["categories"]["can"]["genus"] and rep["topology"]["components"] >= 1
 
 
 @pytest.fixture(scope="module")
