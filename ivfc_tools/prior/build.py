@@ -28,7 +28,7 @@ from ..extras import available, ensure
 from ..conventions import CATEGORIES
 from ..fsutil import atomic_path, file_sha256, package_versions, write_text
 from ..meshio import farthest_point_sampling, write_obj
-from . import chamfer, consensus, loading, report
+from . import chamfer, consensus, loading, report, topology
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
 MUG_FRAMES = ("nocs", "spd")
@@ -38,6 +38,30 @@ DEFAULT_EPOCHS = {"spd-ae": 100, "chamfer-mean": 300}
 
 class BuildError(IvfcError, ValueError):
     """A bad input that stops the build; one line naming the file or option."""
+
+
+class PriorCheckError(BuildError):
+    """Consensus meshes that miss their expected topology or the fidelity tolerance, or requested categories
+    without a prior; raised after every category was written. ``manifest`` is the written manifest."""
+
+    def __init__(self, message: str, manifest: dict):
+        super().__init__(message)
+        self.manifest = manifest
+
+
+DEGENERATE_CHAMFER = 0.002
+"""Priors of two categories closer than this (symmetric mean Chamfer, NOCS units) are rejected as degenerate."""
+
+
+def check_distinct(priors: dict[str, np.ndarray], threshold: float = DEGENERATE_CHAMFER) -> None:
+    """BuildError naming the first pair of categories whose priors (n, 3) are closer than ``threshold``."""
+    cats = sorted(priors)
+    for i, a in enumerate(cats):
+        for b in cats[i + 1:]:
+            d = chamfer.chamfer_distance(priors[a], priors[b])
+            if d < threshold:
+                raise BuildError(f"degenerate priors: {a} and {b} are {d:.5f} apart (Chamfer < {threshold}); "
+                                 "the method did not separate the categories (train longer or check the inputs)")
 
 
 def load_spd_file(path, n_points: int = 1024) -> dict[str, np.ndarray]:
@@ -111,7 +135,7 @@ def _swap_in(tmp: Path, final: Path) -> None:
 def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: dict, depth: int, recon: str,
                    seed: int) -> dict:
     """Consensus + all files of one category; returns its report dict."""
-    mesh, cinfo = consensus.build_consensus(prior, depth=depth, recon=recon)
+    mesh, cinfo = consensus.build_consensus(prior, depth=depth, recon=recon, category=category)
     tmp = out / f".{category}.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -121,6 +145,9 @@ def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: di
     _write_obj(tmp / "consensus.obj", mesh)
     rep = {"category": category, **info, "consensus": cinfo,
            **report.mesh_report(mesh, prior, clouds if clouds is not None and len(clouds) else None, seed=seed)}
+    rep["topology"] = {**topology.genus(mesh), "expected": topology.EXPECTED_TOPOLOGY.get(category)}
+    rep["fidelity"] = topology.fidelity(mesh, prior, seed=seed)
+    rep["failures"] = topology.check(category, rep["topology"], rep["fidelity"])
     (tmp / "report.json").write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
     if available("matplotlib"):  # preview.png is the one output that needs matplotlib (pip install 'ivfc[plots]')
         report.save_preview(tmp / "preview.png", mesh, prior, title=f"{category}: {info.get('method', '')}")
@@ -132,8 +159,12 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                  spd_file=None, n_points: int = 1024, poisson_depth: int = 8, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
                  ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
-                 ae_width: float = 1.0) -> dict:
-    """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written)."""
+                 ae_width: float = 1.0, allow_topology: bool = False, category_map=None) -> dict:
+    """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written).
+
+    Raises :class:`PriorCheckError` after writing every category (and the manifest) when a consensus mesh fails
+    :func:`ivfc_tools.prior.topology.check` (unless ``allow_topology``: the failures stay in the reports) or a
+    requested category has no usable mesh."""
     if method not in METHODS:
         raise BuildError(f"--method: unknown {method!r} (expected {', '.join(METHODS)})")
     if mug_frame not in MUG_FRAMES:
@@ -161,8 +192,15 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         meshes = Path(meshes)
         if not meshes.is_dir():
             raise BuildError(f"{meshes}: --meshes is not a directory")
-        resolved, found = loading.discover(meshes, layout, categories)
-        inputs["meshes"] = {"dir": str(meshes), "layout": resolved}
+        try:
+            cmap = loading.load_category_map(category_map) if category_map else None
+        except ValueError as e:
+            raise BuildError(str(e)) from None
+        unassigned: list = []
+        resolved, found = loading.discover(meshes, layout, categories, cmap, unassigned)
+        inputs["meshes"] = {"dir": str(meshes), "layout": resolved, "unassigned": unassigned,
+                            **({"category_map": {"path": str(category_map), "sha256": file_sha256(category_map)}}
+                               if category_map else {})}
         for c in tqdm(categories, desc="load meshes", disable=not progress, unit="category"):
             clouds[c] = loading.load_category(c, found[c], meshes, seed=seed, n_points=n_points)
         inputs["meshes"]["files"] = {c: {os.path.relpath(p, meshes): file_sha256(p) for p in clouds[c].used}
@@ -208,6 +246,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                         "categories": cats, "losses": losses}, tmp)
         extra["final_loss"] = losses[-1] if losses else None
 
+    check_distinct(priors)
     reports = {}
     for c in tqdm(list(priors), desc="consensus", disable=not progress, unit="category"):
         cc = clouds.get(c)
@@ -233,6 +272,15 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         "categories": {c: {"instances_used": len(reports[c]["instances_used"]),
                            "instances_skipped": len(reports[c]["instances_skipped"]),
                            "watertight": reports[c]["watertight"], "manifold": reports[c]["manifold"],
+                           "genus": reports[c]["topology"]["genus"],
+                           "components": reports[c]["topology"]["components"],
+                           "holes": reports[c]["fidelity"]["holes"]["count"],
+                           "prior_to_mesh_mean": reports[c]["fidelity"]["prior_to_mesh_mean"],
+                           "prior_to_mesh_p95": reports[c]["fidelity"]["prior_to_mesh_p95"],
+                           "prior_to_mesh_max": reports[c]["fidelity"]["prior_to_mesh_max"],
+                           "prior_within_tol": reports[c]["fidelity"]["prior_within_tol"],
+                           "mesh_area_within_tol": reports[c]["fidelity"]["mesh_area_within_tol"],
+                           "failures": reports[c]["failures"],
                            "files": {f: file_sha256(out / c / f) for f in
                                      ("prior_points.npy", "consensus.ply", "consensus.obj", "report.json",
                                       "preview.png") if (out / c / f).is_file()}} for c in reports},
@@ -240,4 +288,13 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         **extra,
     }
     write_text(out / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    failed = [c for c in reports if reports[c]["failures"]]
+    problems = []
+    if failed and not allow_topology:
+        problems.append("failed topology/fidelity check: " + "; ".join(
+            f"{c}: {', '.join(reports[c]['failures'])}" for c in failed) + " (--allow-topology accepts them)")
+    if missing:
+        problems.append(f"no usable meshes: {', '.join(missing)}")
+    if problems:
+        raise PriorCheckError(f"{out}: " + "; ".join(problems), manifest)
     return manifest

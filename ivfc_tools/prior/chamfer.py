@@ -4,8 +4,13 @@ All point sets are NOCS-frame (n, 3) float arrays; distances are in NOCS units.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.spatial import cKDTree
+
+if TYPE_CHECKING:  # torch is imported where it is used (the [train] extra)
+    import torch
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
