@@ -18,7 +18,8 @@ from helpers.render_fixtures import write_priors
 from ivfc_tools import conventions as cv
 from ivfc_tools import safeload
 from ivfc_tools.cli import main
-from ivfc_tools.datasets import DatasetError, labels as lb, require_outside
+from ivfc_tools.datasets import DatasetError, require_outside
+from ivfc_tools.datasets.layout import cache_label_path
 from ivfc_tools.datasets import io as dio
 from ivfc_tools.train import results as R
 from ivfc_tools.train import trainer as T
@@ -153,7 +154,7 @@ def test_crafted_cached_label(ds, tmp_path):
     root, marker = ds
     _label_path(root).unlink()          # the frame now takes its label from the cache
     cache = tmp_path / "cache"
-    cached = lb.label_path_in_cache(cache, "Real/train", "scene_1/0000")
+    cached = cache_label_path(cache, "Real/train", "scene_1/0000")
     _plant(cached, Payload(marker), protocol=5)
     _fails_with_one_line(["datasets", "check", "--dataset", "real275", "--root", root, "--split", "train",
                           "--cache", cache], cached, REFUSED)
