@@ -42,7 +42,9 @@ class RenderConfig:
             raise RenderError("need --shard-size >= 1, --workers >= 1, 0 <= --shard-index < --num-shards")
 
     def invariant(self, n_items: int, priors_hash: str) -> dict:
-        """The parameters that determine the output bytes (not workers, partition or resume)."""
-        return {"dataset": self.dataset, "split": self.split, "root": str(self.root), "priors": str(self.priors),
+        """The parameters that determine the output bytes (not workers, partition or resume); paths resolved
+        (a trailing slash or a symlink names the same render)."""
+        return {"dataset": self.dataset, "split": self.split, "root": str(Path(self.root).resolve()),
+                "priors": str(Path(self.priors).resolve()),
                 "priors_hash": priors_hash, "backend": self.backend, "shard_size": self.shard_size,
                 "items": n_items, **self.params.as_dict()}

@@ -96,13 +96,18 @@ def finished(out: Path, name: str) -> dict | None:
 
 
 def new_state(cfg: RenderConfig, j: int, n_items: int) -> dict:
-    """The state of shard j as it starts (samples and skipped filled in as items arrive, sha256 at the end)."""
+    """The state of shard j as it starts (samples and skipped filled in as items arrive, sha256 and bytes at the
+    end); ``compressor``: shards.deflate.implementation(), which the bytes depend on."""
+    from ..shards.deflate import implementation
+
     ids = shard_items(cfg, j, n_items)
-    return {"name": shard_name(cfg, j), "shard": j, "items": [ids.start, ids.stop], "samples": 0, "skipped": []}
+    return {"name": shard_name(cfg, j), "shard": j, "items": [ids.start, ids.stop], "samples": 0, "skipped": [],
+            "compressor": implementation()}
 
 
 def save_state(out: Path, state: dict) -> dict:
-    """Write a finished shard's state file (after the shard's rename); returns the state."""
+    """Write a finished shard's state file (after the shard's rename, with its size); returns the state."""
+    state = {**state, "bytes": (out / state["name"]).stat().st_size}
     save_json(out / STATE_DIR / f"{state['name']}.json", state)
     return state
 

@@ -6,7 +6,8 @@ results in item order and streams them into the shards, so the bytes are identic
 
 Files in OUT: ``<dataset>-<split>-%06d.tar`` complete shards (written under a temporary name, then renamed), the
 resume state under ``.ivfc-render/`` (plan.py), and ``manifest.json`` written last, atomically, once every shard
-of the split is finished (a partition run that is not the last writes ``manifest.part-I-of-K.json`` instead).
+of the split is finished (a partition run that is not the last writes ``manifest.part-I-of-K.json`` instead;
+manifest.py merges them from the shards' recorded states).
 """
 from __future__ import annotations
 
@@ -17,21 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import conventions as cv
-from ..fsutil import package_versions
 from ..prior.store import PriorStoreError, load_consensus, priors_hash
 from ..procpool import WorkerError
 from ..shards.splitting import SplittingWriter
 from ..shards import ShardError
 from .config import RenderConfig, RenderError
-from .plan import (ShardPlan, check_params, finished, new_state, plan_items, plan_shards, save_json, save_state,
-                   shard_items, shard_name, tasks_for)
+from .manifest import write_manifest
+from .plan import (ShardPlan, check_params, new_state, plan_items, plan_shards, save_state, shard_items, shard_name,
+                   tasks_for)
+from .planfile import check_plan_params, make_plan, planned_items, skips_json, write_plan
 from .timing import NO_CLOCK
 from .worker import Worker, prestart, start_workers
-
-VERSIONED = ("ivfc", "numpy", "OpenEXR", "pyrender", "PyOpenGL", "open3d", "trimesh", "Pillow", "webdataset")
-"""Packages whose versions the manifest records (with the deflate implementation)."""
-
 
 @dataclass
 class RenderResult:
@@ -48,29 +45,72 @@ class RenderResult:
         return self.samples / self.seconds if self.seconds > 0 else 0.0
 
 
-def run_render(frames, cfg: RenderConfig, clock=NO_CLOCK) -> RenderResult:
+def run_render(frames, cfg: RenderConfig, clock=NO_CLOCK, plan: dict | None = None,
+               executor=None) -> RenderResult:
     """Render a split (see module doc). RenderError for anything that stops the run (nothing complete lost).
 
-    clock: a timing.StageClock to book the stages on (bench/render_bench.py); by default nothing is timed."""
+    clock: a timing.StageClock to book the stages on (bench/render_bench.py); by default nothing is timed.
+    plan: a render plan (planfile.py): ``frames`` then need only hold the frames of this partition's shards.
+    executor: callable(out, cfg, items, plan, consensus) -> states of the rendered shards (ray_executor.py);
+    by default this process and its worker processes render."""
     clock.begin()
     cfg.check()
     prestart(cfg.backend, cfg.workers)
-    items = plan_items(frames)
-    consensus, phash = _load_priors(cfg.priors, sorted({inst.category for _, inst in items}))
+    if plan is None:
+        items = plan_items(frames)
+        n_items, categories = len(items), sorted({inst.category for _, inst in items})
+    else:
+        n_items, categories = plan["params"]["items"], plan["categories"]
+    consensus, phash = _load_priors(cfg.priors, categories)
     out = Path(cfg.out)
-    inv = cfg.invariant(len(items), phash)
+    inv = cfg.invariant(n_items, phash)
+    if plan is not None:
+        check_plan_params(plan, inv, out / "plan.json")
     check_params(out, cfg, inv)
-    plan = plan_shards(out, cfg, len(items))
+    shard_plan = plan_shards(out, cfg, n_items)
+    _check_kept_compressor(out, shard_plan)
+    if plan is not None:
+        items = planned_items(plan, frames, shard_plan.todo)
     t_start = time.perf_counter()
     try:
-        rendered, n_samples = _render_shards(out, cfg, items, plan, consensus, clock)
+        if executor is None:
+            rendered, n_samples = _render_shards(out, cfg, items, shard_plan, consensus, clock)
+        else:
+            rendered = executor(out, cfg, items, shard_plan, consensus)
+            n_samples = sum(s["samples"] for s in rendered)
     except (ShardError, WorkerError) as e:
         raise RenderError(str(e)) from None
     seconds = time.perf_counter() - t_start
-    known = {**plan.kept, **{s["shard"]: s for s in rendered}}
-    manifest_path = _write_manifest(out, cfg, inv, plan, known)
-    return RenderResult(manifest_path, [s["name"] for s in rendered], [shard_name(cfg, j) for j in plan.kept],
+    known = {**shard_plan.kept, **{s["shard"]: s for s in rendered}}
+    reader_skipped = plan["reader_skipped"] if plan is not None else skips_json(cfg.reader_skipped)
+    manifest_path = write_manifest(out, inv, known, shard_plan.mine, reader_skipped,
+                                   (cfg.num_shards, cfg.shard_index))
+    return RenderResult(manifest_path, [s["name"] for s in rendered], [shard_name(cfg, j) for j in shard_plan.kept],
                         n_samples, [sk for s in rendered for sk in s["skipped"]], seconds)
+
+
+def write_render_plan(frames, cfg: RenderConfig) -> Path:
+    """``ivfc render --plan-only``: the split's plan written to OUT/plan.json (planfile.py), the run-invariant
+    parameters recorded in OUT; returns the plan's path."""
+    cfg.check()
+    items = plan_items(frames)
+    categories = sorted({inst.category for _, inst in items})
+    _, phash = _load_priors(cfg.priors, categories)
+    out = Path(cfg.out)
+    inv = cfg.invariant(len(items), phash)
+    check_params(out, cfg, inv)
+    return write_plan(out, make_plan(items, cfg, inv, categories))
+
+
+def _check_kept_compressor(out: Path, shard_plan: ShardPlan) -> None:
+    """RenderError if --resume would keep shards written with another compressor than this machine's."""
+    from ..shards.deflate import implementation
+
+    mine = implementation()
+    for j, st in sorted(shard_plan.kept.items()):
+        if st.get("compressor") != mine:
+            raise RenderError(f"{out / st['name']}: written with compressor {st.get('compressor', 'unrecorded')!r}, "
+                              f"this machine has {mine!r}; install the pinned wheels (setup.cfg) or use another --out")
 
 
 def _load_priors(priors: Path, categories: list[str]) -> tuple[dict, str]:
@@ -144,43 +184,3 @@ def _progress(cfg: RenderConfig, total: int):
 
     return tqdm(total=total, unit="inst", desc=f"render {cfg.dataset}/{cfg.split}", disable=not cfg.progress,
                 dynamic_ncols=True)
-
-
-def _versions() -> dict:
-    from ..shards.deflate import implementation
-
-    return {**package_versions(VERSIONED), "deflate": implementation()}  # the shard bytes depend on deflate
-
-
-def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, plan: ShardPlan, known: dict[int, dict]) -> Path:
-    """known: the states of the shards this run verified or wrote (others, e.g. of other partitions, are
-    read and their sha256 checked here)."""
-    states = [known[j] if j in known else finished(out, shard_name(cfg, j)) for j in range(plan.n_shards)]
-    complete = all(s is not None for s in states)
-    sel = [states[j] for j in (range(plan.n_shards) if complete else plan.mine) if states[j] is not None]
-    shards = [{k: s[k] for k in ("name", "samples", "sha256", "items")} for s in sel]
-    skipped = [sk for s in sel for sk in s["skipped"]]
-    manifest = {
-        "format": "ivfc-render/1",
-        "dataset": cfg.dataset, "split": cfg.split, "root": str(cfg.root),
-        "priors": str(cfg.priors), "priors_hash": inv["priors_hash"], "backend": cfg.backend,
-        "parameters": {k: inv[k] for k in ("map_size", "rgb_size", "pad", "ball_radius", "half", "shard_size")},
-        "channels": {"coords": {m: list(c) for m, c in cv.COORD_CHANNELS.items()}, "masks": list(cv.MASK_CHANNELS),
-                     "depth": cv.DEPTH_CHANNEL, "exr_meta_attribute": cv.EXR_META_ATTR},
-        "members": [cv.MEMBER_JSON, cv.MEMBER_MAPS, cv.MEMBER_RGB],
-        "versions": _versions(),
-        "shards": shards,
-        "totals": {"instances": inv["items"], "shards": plan.n_shards, "samples": sum(s["samples"] for s in shards),
-                   "skipped": len(skipped)},
-        "skipped": skipped,
-        "reader_skipped": [{"path": str(sk[0]), "reason": str(sk[1]), "kind": getattr(sk, "kind", "error")}
-                           for sk in cfg.reader_skipped],
-        "complete": complete,
-    }
-    if complete:
-        path = out / "manifest.json"
-    else:
-        manifest["partition"] = {"num_shards": cfg.num_shards, "shard_index": cfg.shard_index}
-        path = out / f"manifest.part-{cfg.shard_index}-of-{cfg.num_shards}.json"
-    save_json(path, manifest)
-    return path
