@@ -185,7 +185,7 @@ class Dataset(ABC):
         return self._load(name)
 
     def frames(self, progress: bool = False, verify_color: bool = False, workers: int = 1,
-               method: str = "fork") -> "Iterator[Frame]":
+               method: str = "fork", names: list[str] | None = None) -> "Iterator[Frame]":
         """Yield every usable frame in order; a broken frame is skipped and recorded in ``skipped`` (reset per
         pass).
 
@@ -193,12 +193,13 @@ class Dataset(ABC):
         reports a corrupt one); ``verify_color`` decodes it here too (``ivfc datasets check``). ``workers`` > 1
         loads frames in that many processes (the same frames, skips and order), forked by default: they start
         at once, and the readers use only numpy, Pillow and libspng, which hold no thread pools a fork could
-        break ('forkserver' or 'spawn' also work, slower to start).
+        break ('forkserver' or 'spawn' also work, slower to start). ``names``: only these frames of the listing
+        (e.g. a render plan's), in the given order.
         """
         from tqdm import tqdm
 
         self.skipped = []
-        names = self.list_frames()
+        names = self.list_frames() if names is None else list(names)
         bar = tqdm(total=len(names), desc=f"{self.name} {self.split}", unit="frame", disable=not progress)
         if workers > 1 and len(names) > _FRAME_CHUNK:
             from ..procpool import OrderedWorkers, WorkerError

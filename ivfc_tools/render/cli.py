@@ -10,14 +10,14 @@ from .. import conventions as cv
 from .backends import BACKENDS
 
 
-def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1):
-    """(frames, reader skips) of a split, read by ``workers`` processes; ClickException with the reader's
-    one-line message on failure."""
+def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1, names=None):
+    """(frames, reader skips) of a split (``names``: only these frames), read by ``workers`` processes;
+    ClickException with the reader's one-line message on failure."""
     from ..datasets import DatasetError, open_dataset
 
     try:
         ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
-        frames = list(ds.frames(progress=True, workers=workers))
+        frames = list(ds.frames(progress=True, workers=workers, names=names))
     except DatasetError as e:
         raise click.ClickException(str(e)) from None
     return frames, list(ds.skipped)
@@ -43,9 +43,33 @@ def _with(opts):
     return deco
 
 
-@click.command("render")
-@_with(_dataset_opts)
-@click.option("--out", type=click.Path(file_okay=False), required=True)
+def _env_shard_index() -> int | None:
+    """The array task's index: ``SLURM_ARRAY_TASK_ID`` (less ``SLURM_ARRAY_TASK_MIN``, so ``--array=1-8`` works
+    too) or a Kubernetes indexed Job's ``JOB_COMPLETION_INDEX``; None outside an array job."""
+    import os
+
+    for var, base in (("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_MIN"), ("JOB_COMPLETION_INDEX", None)):
+        v = os.environ.get(var)
+        if v is not None:
+            try:
+                return int(v) - int(os.environ.get(base, 0) if base else 0)
+            except ValueError:
+                raise click.BadParameter(f"{var}={v!r} is not an integer", param_hint="--shard-index") from None
+    return None
+
+
+_dataset_opts_optional = [
+    click.option("--dataset", type=click.Choice(cv.DATASETS), help="[required]"),
+    click.option("--root", type=click.Path(exists=True, file_okay=False), help="dataset root [required]"),
+    click.option("--split", help="[required]"),
+    click.option("--priors", type=click.Path(file_okay=False), help="output of ivfc build-prior [required]"),
+    *_dataset_opts[4:],
+]
+
+
+@click.group("render", invoke_without_command=True, subcommand_metavar="[finalize OUT]")
+@_with(_dataset_opts_optional)
+@click.option("--out", type=click.Path(file_okay=False), help="[required]")
 @click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
               help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
 @click.option("--workers", type=click.IntRange(1), default=1, show_default=True)
@@ -56,27 +80,67 @@ def _with(opts):
 @click.option("--half", is_flag=True, help="store coordinate channels as half floats")
 @click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True)
 @click.option("--num-shards", type=click.IntRange(1), default=1, show_default=True, help="partitions (array jobs)")
-@click.option("--shard-index", type=click.IntRange(0), default=0, show_default=True)
+@click.option("--shard-index", type=click.IntRange(0), default=None,
+              help="this partition [default: $SLURM_ARRAY_TASK_ID - $SLURM_ARRAY_TASK_MIN, $JOB_COMPLETION_INDEX, 0]")
 @click.option("--resume", is_flag=True, help="re-render only missing/incomplete shards")
-def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, workers, map_size, rgb_size, pad,
-           ball_radius, half, shard_size, num_shards, shard_index, resume):
-    """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
+@click.option("--plan-only", is_flag=True,
+              help="read the split once, write OUT/plan.json and stop; later runs with the same options read "
+                   "only the frames of their own shards")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="ray: one Ray task per shard (pip install 'ivfc[ray]'); OUT must be seen by every node")
+@click.option("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")
+@click.pass_context
+def render(ctx, dataset, root, split, priors, cache_dir, mug_meta, out, backend, workers, map_size, rgb_size, pad,
+           ball_radius, half, shard_size, num_shards, shard_index, resume, plan_only, executor, ray_address):
+    """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards.
+
+    ``ivfc render finalize OUT`` merges the partition manifests of a cluster render."""
+    if ctx.invoked_subcommand is not None:  # (the render options are required only without a subcommand)
+        return
+    missing = [f"--{k}" for k, v in (("dataset", dataset), ("root", root), ("split", split), ("priors", priors),
+                                     ("out", out)) if v is None]
+    if missing:
+        raise click.UsageError(f"missing option(s) {', '.join(missing)}", ctx)
     from .maps import MapParams
     from .config import RenderConfig, RenderError
-    from .run import run_render
+    from .planfile import frames_of, read_plan
+    from .run import run_render, write_render_plan
     from .worker import prestart
 
+    if shard_index is None:
+        shard_index = _env_shard_index() or 0
     if shard_index >= num_shards:
-        raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
-    prestart(backend, workers)  # the workers' imports overlap the reading of the split
-    loaders = workers if backend == "raycast" else 1  # (GL runs spawn their workers later, fresh)
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, loaders)
+        raise click.BadParameter(f"{shard_index} must be < --num-shards ({num_shards})", param_hint="--shard-index")
+    try:
+        plan = None if plan_only else read_plan(Path(out))
+    except RenderError as e:
+        raise click.ClickException(str(e)) from None
+    names = None
+    if plan is not None:  # only the frames of this partition's shards
+        names = frames_of(plan, [j for j in range(len(plan["shards"])) if j % num_shards == shard_index])
+    if executor == "local":
+        prestart(backend, workers)  # the workers' imports overlap the reading of the split
+    loaders = workers if backend == "raycast" and executor == "local" else 1  # (GL runs spawn their workers later)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, loaders, names)
+    if plan is not None:
+        n_all = len({name for sh in plan["shards"] for name, _ in sh["frames"]})
+        click.echo(f"plan.json: read {len(names)} of {n_all} planned frames (shards {shard_index} mod {num_shards})",
+                   err=True)
     cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
                        backend=backend, workers=workers,
                        params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
                        num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips)
     try:
-        res = run_render(frames, cfg)
+        if plan_only:
+            path = write_render_plan(frames, cfg)
+            click.echo(f"plan of {sum(len(f.instances) for f in frames)} instances -> {path}")
+            return
+        run_exec = None
+        if executor == "ray":
+            from .ray_executor import RayExecutor
+
+            run_exec = RayExecutor(ray_address)
+        res = run_render(frames, cfg, plan=plan, executor=run_exec)
     except RenderError as e:
         raise click.ClickException(str(e)) from None
     for sk in res.skipped:
@@ -86,6 +150,20 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
     click.echo(f"{res.samples} samples in {len(res.shards_rendered)} new shards ({len(res.shards_kept)} kept) "
                f"in {res.seconds:.1f} s = {res.rate:.1f} instances/s; {len(res.skipped)} skipped; "
                f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}")
+
+
+@render.command("finalize")
+@click.argument("out", type=click.Path(exists=True, file_okay=False))
+def finalize(out):
+    """Merge the partition manifests of OUT into manifest.json (from the recorded shard hashes), remove them."""
+    from .config import RenderError
+    from .manifest import finalize as merge
+
+    try:
+        path = merge(out)
+    except RenderError as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"complete: {path}")
 
 
 @click.command("inspect")

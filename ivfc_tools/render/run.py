@@ -124,15 +124,19 @@ def _load_priors(priors: Path, categories: list[str]) -> tuple[dict, str]:
     return {c: (np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces)) for c, m in meshes.items()}, phash
 
 
-def _render_shards(out: Path, cfg: RenderConfig, items: list, plan: ShardPlan, consensus: dict,
-                   clock) -> tuple[list[dict], int]:
-    """Render the items of ``plan.todo`` into their shards -> (states of the shards written, samples written)."""
+def _render_shards(out: Path, cfg: RenderConfig, items, plan: ShardPlan, consensus: dict,
+                   clock, worker: Worker | None = None) -> tuple[list[dict], int]:
+    """Render the items of ``plan.todo`` into their shards -> (states of the shards written, samples written).
+
+    items: indexable by item id, ``len`` the split's item count; worker: render in this process with it (kept
+    open: a Ray worker's) instead of as ``cfg.workers`` says."""
     ids = [i for j in plan.todo for i in shard_items(cfg, j, len(items))]
     tasks = tasks_for(items, ids)
     states: dict[int, dict] = {}
     n_samples = 0
     with contextlib.ExitStack() as stack:  # closed in reverse: progress bar, open shard, workers
-        results = _results(stack, cfg, tasks, consensus, clock)
+        results = (_results(stack, cfg, tasks, consensus, clock) if worker is None
+                   else (worker.process(f, its, clock) for f, its in tasks))
         shards = stack.enter_context(SplittingWriter(lambda j: out / shard_name(cfg, j),
                                                      post=lambda j, sha: save_state(out, {**states[j], "sha256": sha})))
         bar = stack.enter_context(_progress(cfg, len(ids)))
