@@ -10,7 +10,9 @@ Its split is replicated (a tree of symlinks to its scene folders, under new name
 (``Dataset.frames(workers=N)``), then ``run_render``. --priors: an ``ivfc build-prior`` output; if omitted,
 consensus meshes are built from the SPD priors in ivfc_tools/data (Poisson depth 8, like build-prior).
 
-Columns: ``reading s`` the reader pass (labels, mask and depth for SPD's filters; the colour only sized);
+First line: the reader pass's CPU per frame in one process (labels and mask; depth only for frames without
+an SPD ``_label.pkl`` unless --verify; the colour only sized).
+Columns: ``reading s`` the reader pass (with N loader processes);
 ``render inst/s`` run_render's end-to-end wall rate (planning, priors, worker start-up, the last shard's
 fsync), ``start s`` its seconds until the first frame came back, ``steady`` its rate from then on, which a
 split of any size approaches; ``all inst/s`` reading + rendering, what ``ivfc render`` gives.
@@ -87,6 +89,7 @@ def main() -> None:
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--backend", default="raycast")
     ap.add_argument("--half", action="store_true")
+    ap.add_argument("--verify", action="store_true", help="as ivfc render --verify: decode every depth too")
     args = ap.parse_args()
     args.split = args.split or ("test" if args.dataset == "real275" else "val")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -107,6 +110,12 @@ def main() -> None:
     root, n_frames, n = replicate(data, tmp / "data", args.dataset, args.split, args.instances)
     print(f"data {data} {args.dataset}/{args.split} replicated to {n_frames} frames, {n} instances; priors {priors}")
     print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    ds = open_dataset(args.dataset, root, args.split, verify_depth=args.verify)
+    names = ds.list_frames()
+    c0 = time.process_time()
+    n_read = sum(1 for _ in ds.frames())
+    print(f"reader pass in one process: {1e3 * (time.process_time() - c0) / len(names):.2f} ms CPU per frame "
+          f"({len(names)} frames, {n_read} usable, depth decoded: {'all' if args.verify else 'unlabelled only'})")
     print(f"{'workers':>7} {'reading s':>9} {'render inst/s':>13} {'start s':>7} {'steady':>7} {'all inst/s':>10} | "
           f"CPU ms/inst: {'read':>5} {'mesh':>5} {'render':>6} {'encode':>6} {'main':>5} {'total':>6}")
     for w in [int(x) for x in args.workers.split(",")]:
@@ -115,7 +124,7 @@ def main() -> None:
                            params=MapParams(half=args.half), shard_size=1000, progress=False)
         t_read = time.perf_counter()
         prestart(args.backend, w)  # as ivfc render: the render workers' imports overlap the reading
-        frames = list(open_dataset(args.dataset, root, args.split).frames(workers=w))
+        frames = list(open_dataset(args.dataset, root, args.split, verify_depth=args.verify).frames(workers=w))
         c0, t0 = time.process_time(), time.perf_counter()
         clock = StageClock()  # the run books its stages on it (workers send their totals back)
         res = run_render(frames, cfg, clock=clock)

@@ -19,7 +19,8 @@ SPLITS: dict[str, tuple[str, ...]] = {**{k: v.splits for k, v in SPECS.items()},
 
 
 def open_dataset(name: str, root, split: str, *, cache_dir=None, derive: bool = False, mug_meta=None,
-                 labels_in_mug_frame: bool = False, categories=None, seed: int = 0) -> Dataset:
+                 labels_in_mug_frame: bool = False, categories=None, seed: int = 0,
+                 verify_depth: bool = True) -> Dataset:
     """Open a split of ``name`` in cv.DATASETS ('real275' | 'camera25' | 'wild6d') under ``root``.
 
     cache_dir : folder for derived labels (mirrors the dataset tree; the dataset dir is never written)
@@ -29,6 +30,7 @@ def open_dataset(name: str, root, split: str, *, cache_dir=None, derive: bool = 
     labels_in_mug_frame : label pkls without a ``mug_meta_applied`` key hold mug poses in the mug_meta frame
                 (True for the SPD release)
     categories: Wild6D only, restrict to these categories
+    verify_depth: REAL275/CAMERA25: False skips the depth of frames that have an SPD ``_label.pkl``
     Raises DatasetError (one line naming the path) for an unknown dataset/split or a missing split folder.
     """
     if name not in cv.DATASETS:
@@ -38,7 +40,7 @@ def open_dataset(name: str, root, split: str, *, cache_dir=None, derive: bool = 
     if name == "wild6d":
         return Wild6DDataset(root, split, categories=categories)
     return NocsDataset(SPECS[name], root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
-                       labels_in_mug_frame=labels_in_mug_frame, seed=seed)
+                       labels_in_mug_frame=labels_in_mug_frame, seed=seed, verify_depth=verify_depth)
 
 
 __all__ = ["open_dataset", "Dataset", "Frame", "Instance", "Skip", "DatasetError", "SPLITS", "NocsDataset",

@@ -57,7 +57,10 @@ def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive
 @click.option("--out", "cache_dir", type=click.Path(path_type=Path), required=True,
               help="Cache folder (mirrors the dataset tree); existing labels there are kept (resume).")
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64), help="Worker processes.")
-def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir, workers):
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="ray: chunks of frames as Ray tasks (pip install 'ivfc[ray]'); --out must be seen by every node")
+@click.option("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")
+def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir, workers, executor, ray_address):
     """Write gts-matched or derived labels in SPD _label.pkl format under --out; resumable."""
     from . import open_dataset
     from .io import DatasetError
@@ -71,7 +74,12 @@ def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_di
         ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
                           labels_in_mug_frame=labels_in_mug_frame)
         assert isinstance(ds, NocsDataset)
-        counts = cache_labels(ds, progress=True, workers=workers)
+        if executor == "ray":
+            from .ray_labels import cache_labels_ray
+
+            counts = cache_labels_ray(ds, ray_address, progress=True)
+        else:
+            counts = cache_labels(ds, progress=True, workers=workers)
     except DatasetError as e:
         raise click.ClickException(str(e)) from None
     click.echo(", ".join(f"{k} {v}" for k, v in counts.items()))

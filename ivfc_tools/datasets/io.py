@@ -6,9 +6,7 @@ truncated or corrupt file, so callers can report it and skip the frame.
 from __future__ import annotations
 
 import json
-import os
 import pickle
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -170,17 +168,13 @@ def read_pkl(path):
 
 
 def write_pkl(path, obj) -> None:
-    """Pickle ``obj`` to ``path`` atomically (temp file in the same folder, then rename)."""
+    """Pickle ``obj`` to ``path`` atomically (fsutil.write_pickle: unique temp file, umask permissions), creating
+    its folder."""
+    from ..fsutil import write_pickle
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            pickle.dump(obj, f, protocol=4)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_pickle(path, obj, protocol=4)
 
 
 def read_json(path) -> dict:

@@ -80,11 +80,14 @@ class NocsDataset(Dataset):
     frames without label pkl / gts; mug_meta: {model: (shift, scale)} to output mug poses in SPD's mug frame
     (None: every pose maps the model file's own NOCS frame, the frame of ``_coord.png``);
     labels_in_mug_frame: whether label pkls without an ``mug_meta_applied`` key hold mug poses already in
-    the mug_meta frame (True for the SPD release, whose preprocessing applied mug_meta).
+    the mug_meta frame (True for the SPD release, whose preprocessing applied mug_meta);
+    verify_depth: False skips decoding the depth of frames with an SPD ``_label.pkl`` (its filters were
+    applied when it was written): the < 64 valid-depth-pixel filter then counts mask pixels (~2x faster pass).
     """
 
     def __init__(self, spec: NocsSpec, root, split: str, *, cache_dir=None, derive: bool = False,
-                 mug_meta: dict | None = None, labels_in_mug_frame: bool = False, seed: int = 0):
+                 mug_meta: dict | None = None, labels_in_mug_frame: bool = False, seed: int = 0,
+                 verify_depth: bool = True):
         if split not in spec.splits:
             raise DatasetError(Path(root) / spec.subdir, f"unknown {spec.name} split {split!r} "
                                f"(expected {', '.join(spec.splits)})")
@@ -98,6 +101,7 @@ class NocsDataset(Dataset):
         self.mug_meta = mug_meta
         self.labels_in_mug_frame = labels_in_mug_frame
         self.seed = seed
+        self.verify_depth = verify_depth
         self._extents: dict[Path, np.ndarray] = {}
         if not self.split_dir.is_dir():
             raise DatasetError(self.split_dir, "missing folder")
@@ -141,10 +145,11 @@ class NocsDataset(Dataset):
                 if cv.CLASS_IDS[cv.CATEGORY_OF_SYNSET[synset]] != cls:
                     raise DatasetError(P["meta"], f"instance {inst}: synset {synset} is not class {cls}")
         w, h = image_size(P["color"])  # header only: the colour is decoded where it is used (render, check)
-        depth = read_depth(P["depth"])
+        # an SPD _label.pkl was written after SPD's filters: its frames need no depth unless verify_depth
+        depth = read_depth(P["depth"]) if self.verify_depth or not P["label"].is_file() else None
         ids = read_mask(P["mask"])
         for k, a in (("depth", depth), ("mask", ids)):
-            if a.shape != (h, w):
+            if a is not None and a.shape != (h, w):
                 raise DatasetError(P[k], f"shape {a.shape} differs from the colour image {(h, w)}")
         stats = _mask_stats(P, meta, ids, depth)
         present = set(stats)
@@ -306,9 +311,9 @@ class NocsDataset(Dataset):
 
 
 def _mask_stats(P, meta, ids, depth) -> dict:
-    """base.mask_stats of the meta's instances (valid = depth > 0); DatasetError if the mask holds ids the
-    meta does not list."""
-    stats, covered = mask_stats(ids, sorted(meta), depth > 0, cv.MASK_BACKGROUND)
+    """base.mask_stats of the meta's instances (valid = depth > 0; every mask pixel when depth is None);
+    DatasetError if the mask holds ids the meta does not list."""
+    stats, covered = mask_stats(ids, sorted(meta), None if depth is None else depth > 0, cv.MASK_BACKGROUND)
     if not covered:
         unknown = sorted(set(np.unique(ids).tolist()) - {cv.MASK_BACKGROUND} - set(meta))
         raise DatasetError(P["mask"], f"mask ids {unknown} absent from {P['meta'].name}")

@@ -10,13 +10,14 @@ from .. import conventions as cv
 from .backends import BACKENDS
 
 
-def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1, names=None):
-    """(frames, reader skips) of a split (``names``: only these frames), read by ``workers`` processes;
-    ClickException with the reader's one-line message on failure."""
+def _open_frames(dataset, root, split, cache_dir, mug_meta, workers: int = 1, names=None, verify: bool = True):
+    """(frames, reader skips) of a split (``names``: only these frames), read by ``workers`` processes
+    (``verify``: decode the depth of frames with an SPD label too); ClickException with the reader's one-line
+    message on failure."""
     from ..datasets import DatasetError, open_dataset
 
     try:
-        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
+        ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta, verify_depth=verify)
         frames = list(ds.frames(progress=True, workers=workers, names=names))
     except DatasetError as e:
         raise click.ClickException(str(e)) from None
@@ -52,7 +53,7 @@ def _env_shard_index() -> int | None:
         v = os.environ.get(var)
         if v is not None:
             try:
-                return int(v) - int(os.environ.get(base, 0) if base else 0)
+                return int(v) - int(os.environ.get(base, "0") if base else 0)
             except ValueError:
                 raise click.BadParameter(f"{var}={v!r} is not an integer", param_hint="--shard-index") from None
     return None
@@ -86,12 +87,15 @@ _dataset_opts_optional = [
 @click.option("--plan-only", is_flag=True,
               help="read the split once, write OUT/plan.json and stop; later runs with the same options read "
                    "only the frames of their own shards")
+@click.option("--verify", is_flag=True,
+              help="decode the depth of frames that have an SPD _label.pkl too (its filters were applied when it "
+                   "was written; without --verify the reader pass is ~4x cheaper)")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="ray: one Ray task per shard (pip install 'ivfc[ray]'); OUT must be seen by every node")
 @click.option("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")
 @click.pass_context
 def render(ctx, dataset, root, split, priors, cache_dir, mug_meta, out, backend, workers, map_size, rgb_size, pad,
-           ball_radius, half, shard_size, num_shards, shard_index, resume, plan_only, executor, ray_address):
+           ball_radius, half, shard_size, num_shards, shard_index, resume, plan_only, verify, executor, ray_address):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards.
 
     ``ivfc render finalize OUT`` merges the partition manifests of a cluster render."""
@@ -101,6 +105,7 @@ def render(ctx, dataset, root, split, priors, cache_dir, mug_meta, out, backend,
                                      ("out", out)) if v is None]
     if missing:
         raise click.UsageError(f"missing option(s) {', '.join(missing)}", ctx)
+    from ..errors import IvfcError
     from .maps import MapParams
     from .config import RenderConfig, RenderError
     from .planfile import frames_of, read_plan
@@ -121,7 +126,7 @@ def render(ctx, dataset, root, split, priors, cache_dir, mug_meta, out, backend,
     if executor == "local":
         prestart(backend, workers)  # the workers' imports overlap the reading of the split
     loaders = workers if backend == "raycast" and executor == "local" else 1  # (GL runs spawn their workers later)
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, loaders, names)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, loaders, names, verify)
     if plan is not None:
         n_all = len({name for sh in plan["shards"] for name, _ in sh["frames"]})
         click.echo(f"plan.json: read {len(names)} of {n_all} planned frames (shards {shard_index} mod {num_shards})",
@@ -141,7 +146,7 @@ def render(ctx, dataset, root, split, priors, cache_dir, mug_meta, out, backend,
 
             run_exec = RayExecutor(ray_address)
         res = run_render(frames, cfg, plan=plan, executor=run_exec)
-    except RenderError as e:
+    except IvfcError as e:  # RenderError, or Ray unavailable
         raise click.ClickException(str(e)) from None
     for sk in res.skipped:
         click.echo(f"skipped {sk['key']}: {sk['reason']}", err=True)

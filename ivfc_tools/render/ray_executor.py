@@ -18,26 +18,6 @@ _WORKERS: dict = {}
 """Per Ray worker process: (backend, params, priors, consensus object id) -> Worker."""
 
 
-def import_ray():
-    """The ``ray`` module; RenderError with the install hint if it is missing."""
-    try:
-        import ray
-    except ImportError:
-        raise RenderError("--executor ray needs Ray: pip install 'ivfc[ray]' (on the driver and every node)") from None
-    return ray
-
-
-def init_ray(address: str | None):
-    """Join the Ray cluster at ``address`` (None: $RAY_ADDRESS, else start a local Ray); returns ``ray``."""
-    ray = import_ray()
-    if not ray.is_initialized():
-        try:
-            ray.init(address=address, log_to_driver=False, configure_logging=False)
-        except (ConnectionError, RuntimeError, ValueError) as e:
-            raise RenderError(f"--ray-address {address}: cannot connect to Ray ({e})") from None
-    return ray
-
-
 class _ShardItems:
     """The items of one shard, indexed by their item ids, ``len`` the split's item count (as run._render_shards
     reads ``items``)."""
@@ -77,6 +57,8 @@ class RayExecutor:
     def __call__(self, out: Path, cfg: RenderConfig, items, shard_plan: ShardPlan, consensus: dict) -> list[dict]:
         if cfg.backend != "raycast":
             raise RenderError(f"--executor ray renders with --backend raycast only (got {cfg.backend!r})")
+        from ..rayutil import init_ray
+
         ray = init_ray(self.address)
         ref = ray.put(consensus)
         task = ray.remote(_render_shard).options(num_cpus=1, max_retries=self.max_retries)
@@ -89,9 +71,6 @@ class RayExecutor:
         try:
             return [ray.get(f) for f in futures]
         except ray.exceptions.RayError as e:
-            from ..shards import ShardError
+            from ..rayutil import task_error
 
-            cause = getattr(e, "cause", None)
-            if isinstance(cause, (RenderError, ShardError)):
-                raise RenderError(str(cause)) from None
-            raise RenderError(f"Ray task failed: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+            raise RenderError(task_error(e)) from None
