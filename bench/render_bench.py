@@ -90,6 +90,7 @@ def main() -> None:
     ap.add_argument("--backend", default="raycast")
     ap.add_argument("--half", action="store_true")
     ap.add_argument("--verify", action="store_true", help="as ivfc render --verify: decode every depth too")
+    ap.add_argument("--read-only", action="store_true", help="stop after the reader pass line")
     args = ap.parse_args()
     args.split = args.split or ("test" if args.dataset == "real275" else "val")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -116,6 +117,8 @@ def main() -> None:
     n_read = sum(1 for _ in ds.frames())
     print(f"reader pass in one process: {1e3 * (time.process_time() - c0) / len(names):.2f} ms CPU per frame "
           f"({len(names)} frames, {n_read} usable, depth decoded: {'all' if args.verify else 'unlabelled only'})")
+    if args.read_only:
+        return
     print(f"{'workers':>7} {'reading s':>9} {'render inst/s':>13} {'start s':>7} {'steady':>7} {'all inst/s':>10} | "
           f"CPU ms/inst: {'read':>5} {'mesh':>5} {'render':>6} {'encode':>6} {'main':>5} {'total':>6}")
     for w in [int(x) for x in args.workers.split(",")]:

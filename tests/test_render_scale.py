@@ -156,10 +156,17 @@ def test_mixed_compressor_resume_and_finalize_refused(synth, tmp_path):
     _ivfc(_args(data, priors, out2, "--num-shards", "2", "--shard-index", "0"))
     r = _ivfc(_args(data, priors, out2, "--num-shards", "2", "--shard-index", "1"), env={"IVFC_NO_LIBDEFLATE": "1"},
               check=False)
-    assert "different compressors" in _error(r) and "zlib 1." in _error(r)
-    assert not (out2 / "manifest.json").exists()
+    assert "compressor" in _error(r) and "zlib 1." in _error(r)
+    assert len(_tars(out2)) == 2 and not (out2 / "manifest.json").exists()  # refused before rendering
+    # a finalize over shards of two compressors (partition 1 forced through with zlib into its own OUT,
+    # then its shards and states moved into out2) is refused too
+    out3 = tmp_path / "o3"
+    _ivfc(_args(data, priors, out3, "--num-shards", "2", "--shard-index", "1"), env={"IVFC_NO_LIBDEFLATE": "1"})
+    for p in out3.glob("*.tar"):
+        p.rename(out2 / p.name)
+        (out3 / ".ivfc-render" / f"{p.name}.json").rename(out2 / ".ivfc-render" / f"{p.name}.json")
     r = _ivfc(["render", "finalize", str(out2)], check=False)
-    assert "different compressors" in _error(r)
+    assert "different compressors" in _error(r) and not (out2 / "manifest.json").exists()
 
 
 def _write_many(args):

@@ -9,6 +9,7 @@ is written under a temporary name and renamed when complete, so a retry starts c
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from .config import RenderConfig, RenderError
@@ -62,7 +63,7 @@ class RayExecutor:
         ray = init_ray(self.address)
         ref = ray.put(consensus)
         task = ray.remote(_render_shard).options(num_cpus=1, max_retries=self.max_retries)
-        small = RenderConfig(**{**cfg.__dict__, "workers": 1, "progress": False, "reader_skipped": []})
+        small = dataclasses.replace(cfg, workers=1, progress=False, reader_skipped=[])
         futures = []
         for j in shard_plan.todo:
             ids = shard_items(cfg, j, len(items))

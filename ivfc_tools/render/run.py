@@ -23,7 +23,7 @@ from ..procpool import WorkerError
 from ..shards.splitting import SplittingWriter
 from ..shards import ShardError
 from .config import RenderConfig, RenderError
-from .manifest import write_manifest
+from .manifest import recorded, write_manifest
 from .plan import (ShardPlan, check_params, new_state, plan_items, plan_shards, save_state, shard_items, shard_name,
                    tasks_for)
 from .planfile import check_plan_params, make_plan, planned_items, skips_json, write_plan
@@ -68,7 +68,7 @@ def run_render(frames, cfg: RenderConfig, clock=NO_CLOCK, plan: dict | None = No
         check_plan_params(plan, inv, out / "plan.json")
     check_params(out, cfg, inv)
     shard_plan = plan_shards(out, cfg, n_items)
-    _check_kept_compressor(out, shard_plan)
+    _check_kept_compressor(out, cfg, shard_plan)
     if plan is not None:
         items = planned_items(plan, frames, shard_plan.todo)
     t_start = time.perf_counter()
@@ -102,13 +102,15 @@ def write_render_plan(frames, cfg: RenderConfig) -> Path:
     return write_plan(out, make_plan(items, cfg, inv, categories))
 
 
-def _check_kept_compressor(out: Path, shard_plan: ShardPlan) -> None:
-    """RenderError if --resume would keep shards written with another compressor than this machine's."""
+def _check_kept_compressor(out: Path, cfg: RenderConfig, shard_plan: ShardPlan) -> None:
+    """RenderError, before anything renders, if OUT holds finished shards (kept by --resume, or of other
+    partitions: their recorded states) written with another compressor than this machine's."""
     from ..shards.deflate import implementation
 
     mine = implementation()
-    for j, st in sorted(shard_plan.kept.items()):
-        if st.get("compressor") != mine:
+    others = (recorded(out, shard_name(cfg, j)) for j in range(shard_plan.n_shards) if j not in shard_plan.kept)
+    for st in [*shard_plan.kept.values(), *others]:
+        if st is not None and st.get("compressor") != mine:
             raise RenderError(f"{out / st['name']}: written with compressor {st.get('compressor', 'unrecorded')!r}, "
                               f"this machine has {mine!r}; install the pinned wheels (setup.cfg) or use another --out")
 
