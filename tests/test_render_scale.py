@@ -110,7 +110,7 @@ def test_finalize_merges_parts_without_rehashing(synth, single, tmp_path):
     assert (out / "manifest.json").read_bytes() == (single / "manifest.json").read_bytes()
     man = json.loads((out / "manifest.json").read_text())
     assert {s["compressor"] for s in man["shards"]} == {man["versions"]["deflate"]}
-    assert "deflate-wheel" in man["versions"]["deflate"]
+    assert "deflate wheel" in man["versions"]["deflate"]
     for p in [out / "manifest.json", out / ".ivfc-render" / "params.json", out / ".ivfc-render" / man["shards"][0]["name"]
               .replace(".tar", ".tar.json")]:
         assert p.stat().st_mode & 0o777 == 0o666 & ~_umask(), p

@@ -2,8 +2,8 @@
 render writes the same bytes on every machine that installed the same wheels (``setup.cfg`` pins them).
 
 * :func:`compress` (PNG rows): libdeflate level 1 through the ``deflate`` wheel (which bundles its own
-  libdeflate build); on 256² RGB crops 2.6x faster than Python's zlib level 1 and a little smaller (README,
-  "Compression"). Python's zlib when the wheel is missing.
+  libdeflate build, portable C: the same bytes on any CPU); on 256² RGB crops 2.3x faster than Python's zlib
+  level 1 and 5% smaller (bench/compress_bench.py). Python's zlib when the wheel is missing.
 * :func:`compress_maps` (EXR blocks of float maps): zlib-ng (the ``zlib-ng`` wheel) level 1 with the RLE
   strategy (matches are runs: the maps' background and the masks): 1.6x faster than libdeflate level 1 on the
   sample EXRs at the same size; on PNG rows it is slower and zlib-ng's level 1 50% larger, hence the split.
@@ -59,7 +59,8 @@ _ZNG = _load_zlib_ng()
 
 def implementation() -> str:
     """Which compressors this process uses, with versions (recorded per shard: the bytes depend on them)."""
-    png = f"deflate-wheel {_wheel_version('deflate')}" if _LIB is not None else f"zlib {zlib.ZLIB_RUNTIME_VERSION}"
+    png = (f"libdeflate (deflate wheel {_wheel_version('deflate')})" if _LIB is not None
+           else f"zlib {zlib.ZLIB_RUNTIME_VERSION}")
     exr = f"zlib-ng {_ZNG.ZLIBNG_VERSION} rle" if _ZNG is not None else png
     return f"exr: {exr} level {LEVEL}; png: {png} level {LEVEL}"
 
