@@ -231,3 +231,37 @@ def test_ray_executor_equals_local_run(synth, single, tmp_path):
         ray.shutdown()
     assert _tars(out) == _tars(single)
     assert (out / "manifest.json").read_bytes() == (single / "manifest.json").read_bytes()
+
+
+def test_reader_skips_depth_of_spd_labelled_frames_unless_verify(synth, tmp_path):
+    """verify_depth=False (ivfc render's default) gives the same frames and instances without decoding the depth
+    of frames that have an SPD _label.pkl: a corrupt depth PNG goes unnoticed there, and is reported with it."""
+    import shutil
+
+    import numpy as np
+
+    from ivfc_tools.datasets import open_dataset
+
+    _, data, _ = synth
+    root = shutil.copytree(data, tmp_path / "data", symlinks=True)
+
+    def load(verify):
+        ds = open_dataset("real275", root, "test", verify_depth=verify)
+        return list(ds.frames()), ds.skipped
+
+    fast, _ = load(False)
+    full, _ = load(True)
+    assert fast and all(f.label_source == "label" for f in fast)
+    assert [f.frame for f in fast] == [f.frame for f in full]
+    for a, b in zip(fast, full):
+        assert [(i.index, i.instance_id, i.bbox_xyxy, i.model) for i in a.instances] == \
+               [(i.index, i.instance_id, i.bbox_xyxy, i.model) for i in b.instances]
+        for i, j in zip(a.instances, b.instances):
+            np.testing.assert_array_equal(i.R, j.R)
+            assert i.s == j.s and i.visible_pixels >= j.visible_pixels
+    bad = fast[0].depth_path
+    bad.write_bytes(bad.read_bytes()[:100])  # truncated PNG
+    f2, _ = load(False)
+    assert [f.frame for f in f2] == [f.frame for f in fast]
+    f3, skipped = load(True)
+    assert fast[0].frame not in [f.frame for f in f3] and any(str(bad) in s.path for s in skipped)
