@@ -82,7 +82,8 @@ class NocsDataset(Dataset):
     labels_in_mug_frame: whether label pkls without an ``mug_meta_applied`` key hold mug poses already in
     the mug_meta frame (True for the SPD release, whose preprocessing applied mug_meta);
     verify_depth: False skips decoding the depth of frames with an SPD ``_label.pkl`` (its filters were
-    applied when it was written): the < 64 valid-depth-pixel filter then counts mask pixels (~2x faster pass).
+    applied when it was written): the < 64 valid-depth-pixel filter then counts mask pixels (a ~5x cheaper
+    pass: 1.4 instead of 7.3 ms of CPU a frame on synth REAL275).
     """
 
     def __init__(self, spec: NocsSpec, root, split: str, *, cache_dir=None, derive: bool = False,

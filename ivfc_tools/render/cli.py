@@ -89,7 +89,7 @@ _dataset_opts_optional = [
                    "only the frames of their own shards")
 @click.option("--verify", is_flag=True,
               help="decode the depth of frames that have an SPD _label.pkl too (its filters were applied when it "
-                   "was written; without --verify the reader pass is ~4x cheaper)")
+                   "was written; without --verify the reader pass is ~5x cheaper)")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="ray: one Ray task per shard (pip install 'ivfc[ray]'); OUT must be seen by every node")
 @click.option("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")

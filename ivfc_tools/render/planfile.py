@@ -5,6 +5,7 @@ run reads only the frames of its own shards.
 
     {"format": "ivfc-render-plan/1",
      "params": <the run-invariant parameters, as .ivfc-render/params.json>,
+     "categories": [...],                                        # whose priors every task loads and hashes
      "reader_skipped": [{"path", "reason", "kind"}, ...],      # what the reader dropped (for the manifest)
      "shards": [{"name": "real275-test-000000.tar", "items": [0, 1000],
                  "frames": [["scene_1/0000", [0, 1, 2]], ...]}, ...]}   # each frame with its label indices
