@@ -19,6 +19,7 @@ from ivfc_tools import conventions as cv
 from ivfc_tools import safeload
 from ivfc_tools.cli import main
 from ivfc_tools.datasets import DatasetError, require_outside
+from ivfc_tools.datasets.labels import read_label
 from ivfc_tools.datasets.layout import cache_label_path
 from ivfc_tools.datasets import io as dio
 from ivfc_tools.train import results as R
@@ -294,7 +295,7 @@ def test_real_format_pickles_load_as_pickle_loads_them(tmp_path, protocol):
         assert got["raw"] == "\x00\xff"
     else:
         assert got["raw"] == b"\x00\xff"
-    lab = lb.read_label(path)
+    lab = read_label(path)
     np.testing.assert_array_equal(lab["rotations"][1], np.eye(3)[[1, 0, 2]] * [1, 1, -1])
     np.testing.assert_array_equal(lab["translations"], np.float32([[0.01, -0.02, 0.6], [0.1, 0.0, 0.8]]))
 
