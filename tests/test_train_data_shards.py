@@ -20,8 +20,9 @@ COLORS = {1: (200, 60, 60), 2: (60, 200, 60), 3: (60, 60, 200), 4: (200, 200, 60
           6: (60, 200, 200)}
 
 
-def half_extents(cid):
-    e = np.asarray(EXTENTS[cid], dtype=np.float64)
+def half_extents(cid, extents=None):
+    """Unit-diagonal half extents of class cid's box (``extents``: box extents overriding the class's)."""
+    e = np.asarray(EXTENTS[cid] if extents is None else extents, dtype=np.float64)
     return e / np.linalg.norm(e) / 2
 
 
@@ -43,15 +44,15 @@ def _ray_ellipsoid(o, d, radii):
     return (disc >= 0) & (l > 0), l
 
 
-def _cast(K_crop, n, s, R, t, shape, cid):
+def _cast(K_crop, n, s, R, t, shape, cid, extents=None):
     """Amodal map of one shape through crop camera K_crop (n x n): coords (n, n, 3), mask (n, n), depth, axis."""
     rays = cv.pixel_rays(K_crop, n, n).reshape(-1, 3)
     o = np.broadcast_to(-R.T @ t / s, rays.shape)
     d = rays @ R / s                      # object-frame direction per unit camera z
     if shape == "box":
-        hit, l, axis = _ray_box(o, d, half_extents(cid))
+        hit, l, axis = _ray_box(o, d, half_extents(cid, extents))
     elif shape == "ellipsoid":
-        hit, l = _ray_ellipsoid(o, d, half_extents(cid) * 1.1)
+        hit, l = _ray_ellipsoid(o, d, half_extents(cid, extents) * 1.1)
         axis = np.zeros(len(l), int)
     else:
         hit, l = _ray_ellipsoid(o, d, np.full(3, 0.5))
@@ -63,9 +64,10 @@ def _cast(K_crop, n, s, R, t, shape, cid):
             axis.reshape(n, n))
 
 
-def make_sample(key, frame, index, cid, s, R, t, dataset="real275", split="test", occlude=False):
-    """One :class:`Sample` (SampleMeta, exact maps, RGB of the box in its class colour)."""
-    h = half_extents(cid)
+def make_sample(key, frame, index, cid, s, R, t, dataset="real275", split="test", occlude=False, extents=None):
+    """One :class:`Sample` (SampleMeta, exact maps, RGB of the box in its class colour); ``extents`` : the box's
+    extents (default: the class's EXTENTS)."""
+    h = half_extents(cid, extents)
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * h
     uv = cv.project(cv.to_camera(corners, s, R, t), K)
     x1, y1 = np.floor(uv.min(0)).astype(int)
@@ -83,7 +85,7 @@ def make_sample(key, frame, index, cid, s, R, t, dataset="real275", split="test"
     ch = {}
     masks = {}
     for m, shape in (("nocs", "box"), ("ivfc", "ellipsoid"), ("ball", "ball")):
-        p, mask, depth, _ = _cast(K_map, MAP_SIZE, s, R, t, shape, cid)
+        p, mask, depth, _ = _cast(K_map, MAP_SIZE, s, R, t, shape, cid, extents)
         for c, name in enumerate(cv.COORD_CHANNELS[m]):
             ch[name] = p[..., c]
         masks[m] = mask
@@ -95,7 +97,7 @@ def make_sample(key, frame, index, cid, s, R, t, dataset="real275", split="test"
     ch["mask.nocs"], ch["mask.ivfc"], ch["mask.ball"] = masks["nocs"], masks["ivfc"], masks["ball"]
     ch["mask.visible"] = vis
     # RGB: the box in its class colour, shaded by face, on a grey background
-    _, hit, _, axis = _cast(K_rgb, RGB_SIZE, s, R, t, "box", cid)
+    _, hit, _, axis = _cast(K_rgb, RGB_SIZE, s, R, t, "box", cid, extents)
     shade = np.array([0.6, 1.0, 0.8])[axis]
     rgb = np.full((RGB_SIZE, RGB_SIZE, 3), 90, np.float64)
     rgb[hit] = np.asarray(COLORS[cid])[None] * shade[hit][:, None]
@@ -113,8 +115,9 @@ def random_pose(rng):
     return float(rng.uniform(0.15, 0.3)), R, t
 
 
-def write_shards(out, n_samples, per_shard, seed=0, split="test", per_frame=2):
-    """Write n_samples samples (class ids cycling 1..6, per_frame instances per frame) to shards of per_shard."""
+def write_shards(out, n_samples, per_shard, seed=0, split="test", per_frame=2, size_jitter=0.0):
+    """Write n_samples samples (class ids cycling 1..6, per_frame instances per frame) to shards of per_shard;
+    size_jitter > 0 scales each box extent by U(1 - j, 1 + j) (sizes then vary within a class)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -128,7 +131,11 @@ def write_shards(out, n_samples, per_shard, seed=0, split="test", per_frame=2):
         frame, index = f"scene_1/{i // per_frame:04d}", i % per_frame
         key = cv.sample_key(frame, index)
         s, R, t = random_pose(rng)
-        smp = make_sample(key, frame, index, i % 6 + 1, s, R, t, split=split, occlude=i % 3 == 0)
+        cid = i % 6 + 1
+        ext = None
+        if size_jitter:
+            ext = np.asarray(EXTENTS[cid]) * np.random.default_rng([seed, i]).uniform(1 - size_jitter, 1 + size_jitter, 3)
+        smp = make_sample(key, frame, index, cid, s, R, t, split=split, occlude=i % 3 == 0, extents=ext)
         w.add(key, encode_sample(smp, half=False))
     w.close()
     return [str(p) for p in paths]

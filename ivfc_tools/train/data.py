@@ -54,6 +54,7 @@ from ..shards import ShardError
 from ..shards.reader import decode_members, iter_shard
 from ..shards.sample import SampleMeta
 from .geometry import ego_to_allo
+from .shardspec import ShardSpecError, expand_braces, fetch, is_remote, split_items
 from .sampling import (Entry, EpochPlan, SamplingError, index_shard, parse_mix, parse_sources, read_entry,
                        unit_positions)
 
@@ -75,26 +76,34 @@ class DataError(IvfcError, ValueError):
 
 # ----------------------------------------------------------------------------------------- shard lists
 def list_shards(spec: str | os.PathLike | Iterable[str | os.PathLike]) -> list[str]:
-    """Shard paths from a directory (its ``*.tar``), a glob, a file, a comma-separated string, or a list. Sorted."""
+    """Local shard paths from a spec (:mod:`.shardspec`): a comma-separated string or a list of items, each a
+    directory (its ``*.tar``, sorted), a file, a glob (sorted matches), a brace pattern
+    (``shard-{000000..000009}.tar``), a ``pipe:`` command or a URL (both fetched once into the shard cache)."""
     if isinstance(spec, (str, os.PathLike)):
-        items = [s for s in str(spec).split(",") if s]
+        items = split_items(str(spec))
     else:
         items = [str(s) for s in spec]
     out: list[str] = []
-    for item in items:
-        p = Path(item)
-        if p.is_dir():
-            found = sorted(str(q) for q in p.glob("*.tar"))
-            if not found:
-                raise DataError(f"{p}: no *.tar shards in this directory")
-            out += found
-        elif p.is_file():
-            out.append(str(p))
-        else:
-            found = sorted(glob.glob(item))
-            if not found:
-                raise DataError(f"{item}: no such shard file or directory")
-            out += found
+    try:
+        for item in (x for it in items for x in expand_braces(it)):
+            if is_remote(item):
+                out.append(fetch(item))
+                continue
+            p = Path(item[len("file://"):] if item.startswith("file://") else item)
+            if p.is_dir():
+                found = sorted(str(q) for q in p.glob("*.tar"))
+                if not found:
+                    raise DataError(f"{p}: no *.tar shards in this directory")
+                out += found
+            elif p.is_file():
+                out.append(str(p))
+            else:
+                found = sorted(glob.glob(str(p)))
+                if not found:
+                    raise DataError(f"{item}: no such shard file or directory")
+                out += found
+    except ShardSpecError as e:
+        raise DataError(str(e)) from None
     if not out:
         raise DataError(f"{spec}: no shards given")
     return out
@@ -108,14 +117,15 @@ def _shard_samples(shard: str, suffixes=None):
         raise DataError(str(e)) from None
 
 
-def unit_info() -> tuple[int, int]:
-    """(unit, units): this process's index among all data-reading processes (ranks x DataLoader workers)."""
+def unit_info() -> tuple[int, int, int, int]:
+    """(worker, workers, rank, world) of this data-reading process: its DataLoader worker index and count, and
+    its DistributedDataParallel rank and world size (0, 1 without a process group)."""
     rank, world = 0, 1
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
     wi = get_worker_info()
     wid, nw = (wi.id, wi.num_workers) if wi is not None else (0, 1)
-    return rank * nw + wid, world * nw
+    return wid, nw, rank, world
 
 
 MAP_CHANNELS = tuple(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]) + tuple(cv.MASK_CHANNELS)
@@ -417,7 +427,8 @@ class ShardDataset(IterableDataset):
         return dict(zip(self.plan.names, self.plan.counts))
 
     def set_epoch(self, epoch: int, skip_batches: int = 0, batch_size: int = 1) -> None:
-        """Epoch number (draws and augmentation seeds), batches already consumed in it and the batch size."""
+        """Epoch number (draws and augmentation seeds), global batches already consumed in it and the global batch
+        size (each of ``world`` ranks reads ``batch_size / world`` draws of every batch)."""
         self.epoch, self.skip_batches, self.batch_size = int(epoch), int(skip_batches), int(batch_size)
 
     def batches_per_epoch(self, batch_size: int, drop_last: bool = True) -> int:
@@ -425,10 +436,16 @@ class ShardDataset(IterableDataset):
         n = len(self)
         return n // batch_size if drop_last else -(-n // batch_size)
 
-    def draws(self, unit: int = 0, units: int = 1) -> Iterator[tuple[int, Entry]]:
-        """(epoch position, Entry) of the draws one reader unit yields this epoch (after the skipped batches)."""
+    def draws(self, unit: int = 0, units: int = 1, rank: int = 0, world: int = 1) -> Iterator[tuple[int, Entry]]:
+        """(epoch position, Entry) of the draws DataLoader worker ``unit`` (of ``units``) of rank ``rank`` (of
+        ``world``) yields this epoch (after the skipped batches; see :func:`.sampling.unit_positions`)."""
         draws = self.plan.draws(self.epoch)
-        for pos in unit_positions(len(draws), self.batch_size, unit, units, self.skip_batches, self.train):
+        try:
+            positions = unit_positions(len(draws), self.batch_size, unit, units, self.skip_batches, self.train,
+                                       rank, world)
+        except SamplingError as e:
+            raise DataError(str(e)) from None
+        for pos in positions:
             yield pos, draws[pos]
 
     def fill_cache(self, progress: bool = False) -> None:
@@ -456,8 +473,7 @@ class ShardDataset(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         self.fill_cache()
-        unit, units = unit_info()
-        for pos, e in self.draws(unit, units):
+        for pos, e in self.draws(*unit_info()):
             dec = self._decoded.get((e.shard, e.key)) or self._read(e)
             yield make_sample(dec, self.input_size, self.train, self.seed, self.epoch, self.mean_sizes,
                               self.map_size, self.dzi, pos)

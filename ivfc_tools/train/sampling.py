@@ -7,7 +7,8 @@ path (``/`` -> ``_``) then ``_<label index>``, so an image's samples share the k
 one image's samples may straddle two consecutive shards of a source.
 
 Sources and mix. ``'camera=DIR,real=DIR'`` names training sources (a name may repeat to add shards); a plain
-directory / glob / file list is one source. ``mix = {'camera': 3, 'real': 1}`` sets the share of each source in
+location list (directories, files, globs, brace patterns, ``pipe:`` commands, URLs: ``data.list_shards``) is one
+source; commas inside ``{...}`` belong to a brace pattern. ``mix = {'camera': 3, 'real': 1}`` sets the share of each source in
 an epoch; without it each source contributes in proportion to its images (every image once per epoch).
 
 Epochs (train), as GIVEPose trains (``engine/train.py``: an epoch is a list of image indices, CAMERA:Real = 3:1,
@@ -20,10 +21,12 @@ picks instance ``U{0..n_instances-1}`` of its image from a generator seeded by (
 False`` makes every instance its own image (one draw per instance and epoch). Eval: every instance once, in
 source, shard and tar order.
 
-Readers. Batch b holds draws ``[b B, (b + 1) B)``; reader unit u (of ``units`` = ranks x DataLoader workers)
-yields batches ``b = skip + u, skip + u + units, ...``. A DataLoader takes batches from its workers in turn, so
-the batches arrive in order b = skip, skip + 1, ... whatever the worker count, and resuming after ``skip``
-batches continues the same stream exactly.
+Readers. Global batch b holds draws ``[b B, (b + 1) B)`` (B the global batch size). Under DistributedDataParallel
+with ``world`` ranks, rank r's part of it is the slice ``[b B + r B/world, b B + (r + 1) B/world)``; within a rank,
+DataLoader worker w (of ``workers``) yields the parts of global batches ``b = skip + w, skip + w + workers, ...``.
+A DataLoader takes batches from its workers in turn, so every rank sees global batches b = skip, skip + 1, ... in
+order and the concatenation of the ranks' parts of batch b is the one process's batch b: the global batch stream
+does not depend on the rank or worker count, and resuming after ``skip`` batches continues it exactly.
 """
 from __future__ import annotations
 
@@ -37,6 +40,7 @@ import numpy as np
 
 from ..errors import IvfcError
 from ..shards.reader import split_name
+from .shardspec import split_items
 
 
 class SamplingError(IvfcError, ValueError):
@@ -123,7 +127,7 @@ def parse_sources(spec) -> dict[str, list[str]]:
     if isinstance(spec, dict):
         return {str(k): ([str(v)] if isinstance(v, (str, os.PathLike)) else [str(x) for x in v])
                 for k, v in spec.items()}
-    items = [s for s in str(spec).split(",") if s] if isinstance(spec, (str, os.PathLike)) else [str(s) for s in spec]
+    items = split_items(str(spec)) if isinstance(spec, (str, os.PathLike)) else [str(s) for s in spec]
     named = [_NAMED.match(i) for i in items]
     if not any(named):
         return {"all": items}
@@ -251,11 +255,16 @@ class EpochPlan:
 
 
 def unit_positions(n: int, batch_size: int, unit: int, units: int, skip_batches: int = 0,
-                   drop_last: bool = True) -> list[int]:
-    """Draw positions reader ``unit`` yields: batches b = skip + unit, skip + unit + units, ... of
-    ``batch_size`` draws (out of n; a last partial batch only if not drop_last)."""
+                   drop_last: bool = True, rank: int = 0, world: int = 1) -> list[int]:
+    """Draw positions DataLoader worker ``unit`` (of ``units``) of rank ``rank`` (of ``world``) yields: its rank's
+    slices of global batches b = skip + unit, skip + unit + units, ... of ``batch_size`` draws (out of n; a last
+    partial batch only if not drop_last). ``batch_size`` is the global batch, a multiple of ``world``."""
+    if batch_size % world:
+        raise SamplingError(f"batch size {batch_size} is not a multiple of the {world} ranks")
+    part = batch_size // world
     nb = n // batch_size if drop_last else -(-n // batch_size)
     out: list[int] = []
     for b in range(skip_batches + unit, nb, units):
-        out += range(b * batch_size, min(n, (b + 1) * batch_size))
+        start = b * batch_size + rank * part
+        out += range(start, min(n, start + part))
     return out
