@@ -3,6 +3,7 @@ experiment."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import click
@@ -35,6 +36,9 @@ def _train_options(f):
                           "from it (handle not visible: y-symmetric target)."),
         click.option("--pretrained", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Local timm/torchvision backbone state dict."),
+        click.option("--amp", is_flag=True,
+                     help="Mixed precision on CUDA (bf16 autocast where supported, else fp16 with loss scaling); "
+                          "no effect on CPU."),
         click.option("--resume", is_flag=True, help="Continue the checkpoint in --out exactly."),
         click.option("--quiet", is_flag=True, help="No progress bar."),
     ]
@@ -53,18 +57,43 @@ def _train_options(f):
 @click.option("--oracle", type=click.Choice([o for o in ORACLES if o]), default=None,
               help="Train only the pose head on the ground-truth map (Fig. 4).")
 @_train_options
-def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, workers, seed, mix, sample_per,
-          mug_handle, pretrained, resume, quiet):
-    """Train GIVEPose on ivfc shards (checkpoints, log.jsonl and config.json in --out)."""
+@click.option("--log-every", type=click.IntRange(1), default=10, show_default=True,
+              help="Iterations per log.jsonl line.")
+@click.option("--ckpt-every", type=click.IntRange(1), default=200, show_default=True,
+              help="Iterations between checkpoints (also written at the end and on SIGTERM / SIGINT).")
+@click.option("--ddp", type=click.IntRange(1), default=None, metavar="N",
+              help="DistributedDataParallel over N local processes (torchrun --standalone --nproc-per-node N); "
+                   "--batch-size is the global batch. Several machines: torchrun ... -m ivfc_tools.train.")
+@click.pass_context
+def train(ctx, shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, workers, seed, mix, sample_per,
+          mug_handle, pretrained, amp, resume, quiet, log_every, ckpt_every, ddp):
+    """Train GIVEPose on ivfc shards (checkpoints, log.jsonl and config.json in --out). SIGTERM / SIGINT save a
+    checkpoint first: --resume continues exactly."""
+    if ddp and int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        from .distributed import launch_local
+        ctx.exit(launch_local(ddp, _command_line(ctx, drop=("ddp",))))
     from .trainer import TrainConfig, train as run_train
     try:
         run = run_train(TrainConfig(shards=shards, out=out, preset=preset, variant=variant, oracle=oracle,
                                     epochs=epochs, iters=iters, batch_size=batch_size, lr=lr, workers=workers,
                                     seed=seed, pretrained=pretrained, mix=mix, per_image=sample_per == "image",
-                                    mug_handle=mug_handle), progress=not quiet, resume=resume)
+                                    mug_handle=mug_handle, amp=amp, log_every=log_every, ckpt_every=ckpt_every),
+                        progress=not quiet, resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
-    click.echo(f"run: {run} (checkpoint.pt, log.jsonl, config.json)")
+    if int(os.environ.get("RANK", "0")) == 0:
+        click.echo(f"run: {run} (checkpoint.pt, log.jsonl, config.json)")
+
+
+def _command_line(ctx: click.Context, drop=()) -> list[str]:
+    """The command's options as given (those not at their default), as an argument list."""
+    argv = []
+    for p in ctx.command.params:
+        v = ctx.params.get(p.name)
+        if p.name in drop or not isinstance(p, click.Option) or v is None or v is False or v == p.default:
+            continue
+        argv += [p.opts[-1]] if p.is_flag else [p.opts[-1], str(v)]
+    return argv
 
 
 @click.command("eval", cls=Command)
@@ -116,13 +145,13 @@ def experiment():
                    help="Comma-separated GT maps to compare.")
 @_train_options
 def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, workers, seed, mix, sample_per, mug_handle,
-           pretrained, resume, quiet):
+           pretrained, amp, resume, quiet):
     """Fig. 4: pose head alone on GT NOCS vs IVFC vs Ball maps, same budget; table and plot in --out."""
     from .experiment import run_oracle
     try:
         run_oracle(shards, test, out, maps=maps, progress=not quiet, preset=preset, epochs=epochs, iters=iters,
                    batch_size=batch_size, lr=lr, workers=workers, seed=seed, mix=mix,
-                   per_image=sample_per == "image", mug_handle=mug_handle, resume=resume)
+                   per_image=sample_per == "image", mug_handle=mug_handle, amp=amp, resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"oracle comparison: {out}/oracle.md, oracle.png, oracle.json")

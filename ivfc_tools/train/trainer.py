@@ -16,6 +16,7 @@ import math
 import pickle
 import random
 import re
+import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -27,12 +28,14 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from .. import fsutil
+from . import distributed
 from ..errors import IvfcError, one_line
 from ..safeload import UnsafePickleError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
 from .sampling import parse_sources
 from .losses import compute_losses
 from .model import GIVEPose, ModelConfig
+from .signals import StopRequest, ignore_in_worker
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -85,6 +88,7 @@ class TrainConfig:
     log_every: int = 10
     ckpt_every: int = 200
     device: str | None = None
+    amp: bool = False                     # CUDA autocast (bf16 where supported, else fp16 + GradScaler)
     model_overrides: dict = field(default_factory=dict)
 
     def resolved(self) -> "TrainConfig":
@@ -270,6 +274,30 @@ def load_checkpoint(path) -> dict:
 
 
 # ------------------------------------------------------------------------------------------- training
+class TrainInterrupted(TrainError):
+    """SIGTERM / SIGINT stopped the run after a checkpoint; ``--resume`` continues it exactly."""
+
+
+def _loader(ds: ShardDataset, cfg: TrainConfig, d: distributed.Dist, epoch: int) -> DataLoader:
+    """The epoch's DataLoader of this rank (batch_size / world draws of every global batch). Its own seeded
+    generator: creating its iterator draws a base seed, which must not come from the global RNG that dropout and
+    drop-path use, or a resumed run (one more iterator) would diverge."""
+    g = torch.Generator().manual_seed(distributed.rank_seed(cfg.seed * 100003 + epoch, d.rank))
+    return DataLoader(ds, batch_size=cfg.batch_size // d.world, num_workers=cfg.workers, collate_fn=collate,
+                      drop_last=True, pin_memory=d.device.type == "cuda", generator=g,
+                      worker_init_fn=ignore_in_worker if cfg.workers else None)
+
+
+def _amp(cfg: TrainConfig, d: distributed.Dist):
+    """(autocast dtype or None, GradScaler): bf16 where the GPU has it, else fp16 with loss scaling; off on CPU."""
+    dtype = None
+    if cfg.amp and d.device.type == "cuda":
+        dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    elif cfg.amp and d.main:
+        print(f"note: --amp has no effect on {d.device.type}; training in float32", file=sys.stderr)
+    return dtype, torch.amp.GradScaler(d.device.type, enabled=dtype == torch.float16)
+
+
 def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = False, stop_at: int | None = None,
           **options) -> Path:
     """Train GIVEPose (or an oracle pose head) on shards; returns the run directory.
@@ -277,15 +305,31 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
     Pass a TrainConfig or its fields as keywords (``train(shards=..., out=..., preset='cpu-small', iters=200)``).
     ``resume=True`` continues ``out/checkpoint.pt``; without it an existing checkpoint in ``out`` is an error.
     ``stop_at`` ends this call after that iteration (checkpointed), as if interrupted; resume to go on.
+    Under torchrun (WORLD_SIZE > 1) this process is one DDP rank (see .distributed); SIGTERM / SIGINT checkpoint
+    and raise TrainInterrupted.
     """
-    cfg = (cfg or TrainConfig(**options)).resolved()
+    cfg = cfg or TrainConfig(**options)
+    d = distributed.setup(cfg.device)
+    try:
+        with StopRequest() as stop:
+            return _train(cfg, d, stop, progress, resume, stop_at)
+    finally:
+        d.close()
+
+
+def _train(cfg: TrainConfig, d: distributed.Dist, stop: StopRequest, progress: bool, resume: bool,
+           stop_at: int | None) -> Path:
+    with d.rank0_first():                 # rank 0 fetches pipe:/URL shards into the cache, the others reuse them
+        cfg = cfg.resolved()
     mcfg = cfg.model_config()
     run = Path(cfg.out)
     ckpt_path = run / CHECKPOINT
     if ckpt_path.exists() and not resume:
         raise TrainError(f"{run}: already holds a checkpoint; pass --resume to continue it or choose another --out")
+    if cfg.batch_size % d.world:
+        raise TrainError(f"--batch-size {cfg.batch_size} (the global batch) is not a multiple of the {d.world} ranks")
     run.mkdir(parents=True, exist_ok=True)
-    device = pick_device(cfg.device)
+    device = d.device
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     ckpt = None
@@ -310,47 +354,64 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
     total = int(cfg.iters) if cfg.iters else int(cfg.epochs) * ipe
 
     model = build_model(mcfg, cfg.seed, cfg.pretrained).to(device)
+    if d.rank:                            # own dropout / drop-path stream per rank; rank 0 keeps the seed's
+        torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
+    net = distributed.wrap(model, d)
     opt, sched = build_optimizer(model, cfg, total)
+    amp_dtype, scaler = _amp(cfg, d)
     config = {"train": asdict(cfg), "model": mcfg.to_dict(), "mean_sizes": {str(k): list(map(float, v))
               for k, v in mean_sizes.items()}, "iters_per_epoch": ipe, "total_iters": total,
-              "samples": len(ds), "source_draws": ds.source_counts()}
+              "samples": len(ds), "source_draws": ds.source_counts(), "world_size": d.world}
     it = epoch = in_epoch = 0
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
+        if ckpt.get("scaler"):
+            scaler.load_state_dict(ckpt["scaler"])
         it, epoch, in_epoch = ckpt["iteration"], ckpt["epoch"], ckpt["iter_in_epoch"]
-        _set_rng_state(ckpt["rng"])
-        _trim_log(run / LOG, it)
-    else:
+        ranks = ckpt.get("rng_ranks") or [ckpt["rng"]]
+        if d.rank < len(ranks):           # a rank the saved run did not have keeps its fresh seed
+            _set_rng_state(ranks[d.rank])
+        if d.main:
+            _trim_log(run / LOG, it)
+    elif d.main:
         (run / LOG).unlink(missing_ok=True)
         fsutil.write_text(run / CONFIG, json.dumps(config, indent=1) + "\n")
 
     def checkpoint():
-        save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                     "iteration": it, "epoch": epoch, "iter_in_epoch": in_epoch, "rng": _rng_state(),
-                     "config": config, "done": it >= total}, ckpt_path)
+        states = d.gather(_rng_state())   # a collective: every rank checkpoints at the same iterations
+        if d.main:
+            save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                         "scaler": scaler.state_dict(), "iteration": it, "epoch": epoch, "iter_in_epoch": in_epoch,
+                         "rng": states[0], "rng_ranks": states, "config": config, "done": it >= total}, ckpt_path)
 
-    ds.fill_cache(progress=progress)      # decode once in this process; forked workers share it
-    model.train()
+    ds.fill_cache(progress=progress and d.main)   # decode once in this process; forked workers share it
+    net.train()
     bar = tqdm(total=total, initial=it, desc=f"train {cfg.preset}/{cfg.oracle or cfg.variant}", unit="it",
-               disable=not progress, dynamic_ncols=True)
+               disable=not (progress and d.main), dynamic_ncols=True)
     sums: dict[str, float] = {}
     n_sum, t0 = 0, time.time()
-    with open(run / LOG, "a") as log:
-        while it < total and it != stop_at:
+    start_it, stopped = it, False
+    log = open(run / LOG, "a") if d.main else None
+    try:
+        while it < total and it != stop_at and not stopped:
             ds.set_epoch(epoch, skip_batches=in_epoch, batch_size=cfg.batch_size)
-            loader = DataLoader(ds, batch_size=cfg.batch_size, num_workers=cfg.workers, collate_fn=collate,
-                                drop_last=True, pin_memory=device.type == "cuda")
+            loader = _loader(ds, cfg, d, epoch)
             for batch in loader:
                 batch = to_device(batch, device)
-                out = model(batch)
+                with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                    out = net(batch)
+                if amp_dtype is not None:   # losses in float32
+                    out = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in out.items()}
                 losses = compute_losses(out, batch, mcfg)
                 opt.zero_grad()
-                losses["total"].backward()
+                scaler.scale(losses["total"]).backward()
                 if cfg.clip:
+                    scaler.unscale_(opt)
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
-                opt.step()
+                scaler.step(opt)
+                scaler.update()
                 sched.step()
                 it += 1
                 in_epoch += 1
@@ -360,23 +421,33 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
                 if in_epoch >= ipe:
                     epoch, in_epoch = epoch + 1, 0
                 if it % cfg.log_every == 0 or it == total:
-                    rec = {"iter": it, "epoch": epoch, "lr": sched.get_last_lr()[0], "time": round(time.time() - t0, 3),
-                           **{k: v / n_sum for k, v in sums.items()}}
-                    log.write(json.dumps(rec) + "\n")
-                    log.flush()
-                    bar.set_postfix(loss=f"{rec['total']:.4f}")
+                    names = sorted(sums)
+                    means = d.mean(torch.tensor([sums[k] for k in names], dtype=torch.float64)) / n_sum
+                    if d.main:
+                        rec = {"iter": it, "epoch": epoch, "lr": sched.get_last_lr()[0],
+                               "time": round(time.time() - t0, 3), **dict(zip(names, means.tolist()))}
+                        log.write(json.dumps(rec) + "\n")
+                        log.flush()
+                        bar.set_postfix(loss=f"{rec['total']:.4f}")
                     sums, n_sum = {}, 0
                 bar.update(1)
-                if it % cfg.ckpt_every == 0 or it == total or it == stop_at:
+                stopped = d.any(stop.signal is not None)
+                if it % cfg.ckpt_every == 0 or it == total or it == stop_at or stopped:
                     checkpoint()
-                if it >= total or in_epoch == 0 or it == stop_at:
+                if it >= total or in_epoch == 0 or it == stop_at or stopped:
                     break
             else:
                 epoch, in_epoch = epoch + 1, 0   # loader ran dry early (cannot happen with exact counts)
             del loader
-    bar.close()
-    if ckpt is not None and it == ckpt["iteration"]:
+    finally:
+        if log is not None:
+            log.close()
+        bar.close()
+    if ckpt is not None and it == start_it:
         checkpoint()
+    if stopped:
+        raise TrainInterrupted(f"{ckpt_path}: {stop.signal or 'a signal to another rank'} at iteration {it}; "
+                               "checkpoint saved, --resume continues the run exactly")
     return run
 
 
