@@ -45,24 +45,15 @@ def test_lookahead_and_schedule():
     assert float(w.detach()) == pytest.approx(1.0)   # fast reached 2, slow 0 -> 0 + 0.5 * 2
 
 
-def test_train_resumes_exactly_and_loss_drops(data, tmp_path):
+def test_train_refuses_an_existing_checkpoint_and_loss_drops(data, tmp_path):
+    """(Exact resume of the full model: test_train_resume.py.)"""
     train_shards, _ = data
-    full = T.train(_cfg(train_shards, tmp_path / "full"), progress=False)
     part = tmp_path / "part"
     T.train(_cfg(train_shards, part), progress=False, stop_at=5)
     ck = T.load_checkpoint(part)
     assert ck["iteration"] == 5 and not ck["done"]
     with pytest.raises(T.TrainError, match="--resume"):
         T.train(_cfg(train_shards, part), progress=False)
-    T.train(_cfg(train_shards, part), progress=False, resume=True)
-    a, b = T.load_checkpoint(full), T.load_checkpoint(part)
-    assert b["done"] and b["iteration"] == 8 and b["epoch"] == 4
-    for k in a["model"]:
-        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=0)
-    la, lb = T.read_log(full), T.read_log(part)
-    assert [r["iter"] for r in lb] == list(range(1, 9))
-    for ra, rb in zip(la, lb):
-        assert ra["total"] == pytest.approx(rb["total"], rel=0, abs=0) and set(ra) >= {"rot", "pm", "trans", "lr"}
     # a longer run on the same 8 samples (DZI on): the loss clearly falls
     long = T.train(_cfg(train_shards, tmp_path / "long", iters=100, log_every=20, lr=2e-2), progress=False)
     log = T.read_log(long)
@@ -171,3 +162,13 @@ def test_instance_accuracy_counts_every_instance():
     can = dataclasses.replace(meta, class_id=cv.CLASS_IDS["can"], category="can")
     acc = instance_accuracy([(can, R0 @ ry(90.0), t / s, None), (meta, R0 @ ry(90.0), t / s, None)])
     assert acc["10deg"] == 50.0
+
+
+def test_amp_on_cpu_is_a_noted_no_op(data, tmp_path, capsys):
+    train_shards, _ = data
+    a = T.train(_cfg(train_shards, tmp_path / "a", iters=3), progress=False)
+    capsys.readouterr()
+    b = T.train(_cfg(train_shards, tmp_path / "b", iters=3, amp=True), progress=False)
+    assert "--amp has no effect on cpu" in capsys.readouterr().err
+    wa, wb = T.load_checkpoint(a)["model"], T.load_checkpoint(b)["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
