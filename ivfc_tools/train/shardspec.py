@@ -81,7 +81,7 @@ def expand_braces(s: str) -> list[str]:
             alts = split_items(body, keep_empty=True)
         if m or len(alts) > 1:
             head, tail = s[:i], s[j + 1:]
-            return [head + x + rest for a in alts for x in expand_braces(a) for rest in expand_braces(tail)]
+            return [head + x + rest for alt in alts for x in expand_braces(alt) for rest in expand_braces(tail)]
         i = s.find("{", j + 1)
     return [s]
 
