@@ -98,7 +98,7 @@ def run_steps(out: Path, steps: list[Step], echo=click.echo) -> dict[str, float]
               help="Folder for everything the demo makes (data, priors, shards, run, eval).")
 @click.option("--scale", type=click.Choice(["tiny", "small", "full"]), default="small", show_default=True,
               help="Size of the synthetic dataset (tiny: a smoke run in about a minute).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic data and the training.")
 @click.option("--iters", type=click.IntRange(1), default=None, help="Training iterations (default: the preset's).")
 @click.option("--fresh", is_flag=True, help="Delete --out first and start over.")
 def demo(out: Path, scale: str, seed: int, iters: int | None, fresh: bool) -> None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from .. import conventions as cv
 from . import SPLITS, open_dataset
@@ -21,6 +22,8 @@ class SplitReport:
     instances: Counter = field(default_factory=Counter)
     sources: Counter = field(default_factory=Counter)
     skipped: list[Skip] = field(default_factory=list)
+    missing_models: set = field(default_factory=set)
+    """model files named by usable instances that do not exist (a render skips those instances)"""
 
     @property
     def errors(self) -> list[Skip]:
@@ -41,6 +44,8 @@ def check_split(name: str, root, split: str, progress: bool = False, **opts) -> 
             rep.sources[fr.label_source] += 1
             for inst in fr.instances:
                 rep.instances[inst.category] += 1
+                if inst.model_path is not None and not Path(inst.model_path).is_file():
+                    rep.missing_models.add(str(inst.model_path))
         rep.skipped = list(ds.skipped)
     except DatasetError as e:
         rep.skipped.append(Skip(e.path, e.problem, "error"))
@@ -52,6 +57,34 @@ def check_dataset(name: str, root, splits=None, progress: bool = False, **opts) 
     return [check_split(name, root, s, progress, **opts) for s in (splits or SPLITS[name])]
 
 
+def render_needs(rep: SplitReport, derive: bool = False) -> list[str]:
+    """What is missing for ``ivfc render`` of this split to render every instance (empty: nothing), one line
+    each: broken files, unlabelled frames (and the remedy), missing model files, no instance at all."""
+    needs = []
+    if rep.errors:
+        needs.append(f"{len(rep.errors)} broken file(s) listed under errors (their frames or instances are skipped)")
+    unl = rep.by_kind("unlabelled")
+    if unl and not derive:
+        needs.append(f"labels for {len(unl)} frame(s): `ivfc render --derive --cache-dir C`, or "
+                     f"`ivfc datasets labels --derive --cache-dir C` first and `--cache-dir C` (or SPD's _label.pkl "
+                     f"files in the split)")
+    if rep.missing_models:
+        first = sorted(rep.missing_models)[0]
+        needs.append(f"{len(rep.missing_models)} model file(s), e.g. {first} (obj_models/ of the release)")
+    if not sum(rep.instances.values()) and not (unl and not derive):
+        needs.append("an annotated instance: the split yields none")
+    return needs
+
+
+def report_dict(rep: SplitReport, derive: bool = False) -> dict:
+    """The report as JSON-ready data (``ivfc datasets check --json``)."""
+    return {"dataset": rep.dataset, "split": rep.split, "listed": rep.listed, "frames": rep.frames,
+            "instances": dict(rep.instances), "label_sources": dict(rep.sources),
+            "skipped": {k: len(rep.by_kind(k)) for k in ("error", "filter", "unlabelled", "fixed")},
+            "errors": [{"path": str(s.path), "reason": s.reason} for s in rep.errors],
+            "missing_models": sorted(rep.missing_models), "render_needs": render_needs(rep, derive)}
+
+
 def _reason_class(reason: str) -> str:
     """Group similar reasons: digits -> '#'."""
     import re
@@ -59,8 +92,9 @@ def _reason_class(reason: str) -> str:
     return re.sub(r"\d+(\.\d+)?", "#", reason)
 
 
-def format_report(reports: list[SplitReport], examples: int = 3) -> str:
-    """Human-readable text: per split counts, every error on its own line, filters grouped with examples."""
+def format_report(reports: list[SplitReport], examples: int = 3, derive: bool = False) -> str:
+    """Human-readable text: per split counts, every error on its own line, filters grouped with examples, and
+    what a render of the split still needs (:func:`render_needs`)."""
     lines = []
     for r in reports:
         cats = ", ".join(f"{c} {r.instances[c]}" for c in cv.CATEGORIES if r.instances[c]) or "none"
@@ -83,4 +117,7 @@ def format_report(reports: list[SplitReport], examples: int = 3) -> str:
         if errs:
             lines.append(f"  errors: {len(errs)}")
             lines.extend(f"    ERROR {s.path}: {s.reason}" for s in errs)
+        needs = render_needs(r, derive)
+        lines.append("  render: ready" if not needs else "  render needs:")
+        lines.extend(f"    - {n}" for n in needs)
     return "\n".join(lines)

@@ -6,7 +6,8 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import Group
+from ..cliutil import (Group, cache_dir_option, emit_summary, note, output_options, progress_enabled,
+                       resolve_workers, workers_option)
 
 
 def _common(f):
@@ -31,18 +32,24 @@ def datasets() -> None:
 @datasets.command("check")
 @_common
 @click.option("--split", default=None, help="One split (default: all splits of the dataset).")
-@click.option("--cache", "cache_dir", type=click.Path(path_type=Path), default=None,
-              help="Label cache written by `ivfc datasets labels`.")
+@cache_dir_option("--cache", help="Label cache written by `ivfc datasets labels` or `ivfc render --derive`.")
 @click.option("--derive", is_flag=True, help="Derive poses for frames without labels (not cached by check).")
-@click.option("--examples", default=3, show_default=True, help="Example paths per filter reason.")
-def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive, examples):
-    """Validate a dataset and print per-split counts; exit 1 if any file is broken."""
-    from .check import check_dataset, format_report
+@click.option("--examples", type=click.IntRange(0), default=3, show_default=True,
+              help="Example paths per filter reason.")
+@output_options
+def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive, examples, quiet, as_json):
+    """Validate a dataset, print per-split counts and what a render still needs; exit 1 if any file is broken."""
+    from .check import check_dataset, format_report, report_dict
 
-    reports = check_dataset(dataset, root, [split] if split else None, progress=True, cache_dir=cache_dir,
-                            derive=derive, mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame)
-    click.echo(format_report(reports, examples))
+    reports = check_dataset(dataset, root, [split] if split else None, progress=progress_enabled(quiet),
+                            cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
+                            labels_in_mug_frame=labels_in_mug_frame)
     n = sum(len(r.errors) for r in reports)
+    if as_json:
+        emit_summary({"dataset": dataset, "root": str(root), "errors": n,
+                      "splits": [report_dict(r, derive) for r in reports]}, "", True)
+    else:
+        click.echo(format_report(reports, examples, derive))
     if n:
         raise click.ClickException(f"{n} error(s) in {dataset} at {root}")
 
@@ -51,11 +58,12 @@ def check(dataset, root, mug_meta, labels_in_mug_frame, split, cache_dir, derive
 @_common
 @click.option("--split", required=True, help="Split to label.")
 @click.option("--derive", is_flag=True, help="Derive poses (coord vs depth) where no gts exist.")
-@click.option("--out", "cache_dir", type=click.Path(path_type=Path), required=True,
-              help="Cache folder (mirrors the dataset tree); existing labels there are kept (resume).")
-@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64), help="Worker processes.")
-def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir, workers):
-    """Write gts-matched or derived labels in SPD _label.pkl format under --out; resumable."""
+@cache_dir_option("--out", required=True,
+                  help="Cache folder (mirrors the dataset tree); existing labels there are kept (resume).")
+@workers_option("Labelling processes")
+@output_options
+def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_dir, workers, quiet, as_json):
+    """Write gts-matched or derived labels in SPD _label.pkl format under --cache-dir; resumable."""
     from . import open_dataset, require_outside
     from .nocs import NocsDataset, cache_labels
 
@@ -65,9 +73,10 @@ def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_di
     ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
                       labels_in_mug_frame=labels_in_mug_frame)
     assert isinstance(ds, NocsDataset)
-    counts = cache_labels(ds, progress=True, workers=workers)
-    click.echo(", ".join(f"{k} {v}" for k, v in counts.items()))
+    counts = cache_labels(ds, progress=progress_enabled(quiet), workers=resolve_workers(workers))
     for s in ds.skipped:
-        click.echo(f"  {s.kind}: {s.path}: {s.reason}")
+        note(f"  {s.kind}: {s.path}: {s.reason}", quiet or as_json)
+    emit_summary({**counts, "cache_dir": str(cache_dir), "skipped": len(ds.skipped)},
+                 ", ".join(f"{k} {v}" for k, v in counts.items()), as_json)
     if counts["failed"]:
         raise click.ClickException(f"{counts['failed']} frame(s) failed")

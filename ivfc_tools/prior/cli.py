@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from ..cliutil import Command, comma_list_option
+from ..cliutil import Command, comma_list_option, emit_summary, note, output_options, progress_enabled
 from ..conventions import CATEGORIES
 
 
@@ -24,7 +24,8 @@ from ..conventions import CATEGORIES
               help="SPD mean_points_emb.npy (6x1024x3, order bottle,bowl,camera,can,laptop,mug).")
 @click.option("--points", "n_points", type=click.IntRange(16, 100000), default=1024, show_default=True,
               help="Points per prior.")
-@click.option("--poisson-depth", type=click.IntRange(4, 12), default=8, show_default=True)
+@click.option("--poisson-depth", type=click.IntRange(4, 12), default=8, show_default=True,
+              help="Screened Poisson octree depth of the consensus mesh.")
 @click.option("--recon", type=click.Choice(["open3d", "pymeshlab"]), default="open3d", show_default=True,
               help="Poisson implementation (both screened Poisson, single-threaded, deterministic).")
 @click.option("--epochs", type=click.IntRange(1, None), default=None,
@@ -33,15 +34,16 @@ from ..conventions import CATEGORIES
               help="spd-ae Adam learning rate (SPD: 1e-4 on ShapeNet; ~1e-3 for a few dozen shapes).")
 @click.option("--ae-width", type=click.FloatRange(0.05, 4.0), default=1.0, show_default=True,
               help="spd-ae hidden-layer width factor (1.0 = SPD's layer sizes; smaller trains faster on CPU).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of sampling and training.")
 @click.option("--mug-frame", type=click.Choice(["nocs", "spd"]), default="nocs", show_default=True,
               help="Frame of an imported SPD mug prior. SPD's mug prior lives in SPD's re-centred mug frame "
                    "(mug_meta: origin on the body axis). nocs: re-centre it to the NOCS bbox frame (bbox centre "
                    "at 0, diagonal 1, like every NOCS model, so IVFC maps share the NOCS mug pose); spd: keep it "
                    "as SPD ships it (pair it with mug_meta-transformed poses). import-spd only.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
+@output_options
 def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_depth, recon, epochs, ae_lr,
-                ae_width, seed, mug_frame, out):
+                ae_width, seed, mug_frame, out, quiet, as_json):
     """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
@@ -52,13 +54,18 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
     try:
         manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=categories,
                                 spd_file=spd_file, n_points=n_points, poisson_depth=poisson_depth, recon=recon,
-                                epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width)
+                                epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width,
+                                progress=progress_enabled(quiet))
     except OSError as e:
         raise click.ClickException(" ".join(str(e).split())) from None
     if not manifest["categories"]:
         raise click.ClickException(f"{meshes}: no category has a usable mesh")
-    for c, r in manifest["categories"].items():
-        click.echo(f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
-                   f"watertight={r['watertight']} manifold={r['manifold']}")
     if manifest["categories_without_prior"]:
-        click.echo(f"no usable meshes: {', '.join(manifest['categories_without_prior'])}", err=True)
+        note(f"no usable meshes: {', '.join(manifest['categories_without_prior'])}", quiet)
+    cats = {c: {k: r[k] for k in ("instances_used", "instances_skipped", "watertight", "manifold")}
+            for c, r in manifest["categories"].items()}
+    emit_summary({"out": str(out), "method": method, "categories": cats,
+                  "categories_without_prior": manifest["categories_without_prior"]},
+                 "\n".join(f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
+                           f"watertight={r['watertight']} manifold={r['manifold']}" for c, r in cats.items()),
+                 as_json)

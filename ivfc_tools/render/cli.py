@@ -7,27 +7,39 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import Command, comma_list_option
+from ..cliutil import (Command, cache_dir_option, comma_list_option, emit_summary, note, output_options,
+                       progress_enabled, resolve_workers, workers_option)
 from .backends import BACKENDS
 
 
-def _open_frames(dataset, root, split, cache_dir, mug_meta, out, workers: int = 1):
-    """(frames, reader skips) of a split, read by ``workers`` processes; DatasetError on failure, or if ``out``
-    lies inside the dataset root."""
+def _open_frames(dataset, root, split, cache_dir, mug_meta, out, workers: int = 1, derive: bool = False,
+                 progress: bool = True):
+    """(frames, reader skips) of a split, read by ``workers`` processes (deriving missing labels into
+    ``cache_dir`` with ``derive``); DatasetError on failure, or if ``out`` or ``cache_dir`` lies inside the
+    dataset root."""
     from ..datasets import open_dataset, require_outside
 
     require_outside(out, root)
-    ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta)
-    frames = list(ds.frames(progress=True, workers=workers))
+    if cache_dir is not None:
+        require_outside(cache_dir, root)
+    ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta)
+    frames = list(ds.frames(progress=progress, workers=workers))
     return frames, list(ds.skipped)
 
 
+_BACKEND_HELP = "raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)"
+
 _dataset_opts = [
-    click.option("--dataset", type=click.Choice(cv.DATASETS), required=True),
-    click.option("--root", type=click.Path(exists=True, file_okay=False), required=True, help="dataset root"),
-    click.option("--split", required=True),
-    click.option("--priors", type=click.Path(file_okay=False), required=True, help="output of ivfc build-prior"),
-    click.option("--cache-dir", type=click.Path(file_okay=False), default=None, help="derived labels cache"),
+    click.option("--dataset", type=click.Choice(cv.DATASETS), required=True, help="Dataset layout of --root."),
+    click.option("--root", type=click.Path(exists=True, file_okay=False), required=True,
+                 help="Dataset root (see README, Using the real datasets)."),
+    click.option("--split", required=True, help="Split: real275 train|test, camera25 train|val, wild6d test."),
+    click.option("--priors", type=click.Path(file_okay=False), required=True,
+                 help="Output folder of ivfc build-prior (checked before the split is read)."),
+    cache_dir_option(),
+    click.option("--derive", is_flag=True,
+                 help="Derive labels of frames with no _label.pkl, gts or cached label (RANSAC Umeyama, "
+                      "coord vs depth) while reading; cached under --cache-dir when given."),
     click.option("--mug-meta", type=click.Path(exists=True, dir_okay=False), default=None,
                  help="SPD mug_meta.pkl: mugs in SPD's re-centred frame"),
 ]
@@ -44,44 +56,61 @@ def _with(opts):
 
 @click.command("render", cls=Command)
 @_with(_dataset_opts)
-@click.option("--out", type=click.Path(file_okay=False), required=True)
-@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
-              help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
-@click.option("--workers", type=click.IntRange(1), default=1, show_default=True)
-@click.option("--map-size", type=click.IntRange(8), default=128, show_default=True)
-@click.option("--rgb-size", type=click.IntRange(8), default=256, show_default=True)
-@click.option("--pad", type=click.FloatRange(min=0.1), default=2.0, show_default=True)
-@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False), required=True,
+              help="Output folder of the shards and manifest.json (outside the dataset root).")
+@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True, help=_BACKEND_HELP)
+@workers_option("Processes reading the split and rendering")
+@click.option("--map-size", type=click.IntRange(8), default=128, show_default=True,
+              help="Side of the square NOCS / IVFC / Ball maps, px.")
+@click.option("--rgb-size", type=click.IntRange(8), default=256, show_default=True,
+              help="Side of the square RGB crop, px (same box as the maps).")
+@click.option("--pad", type=click.FloatRange(min=0.1), default=2.0, show_default=True,
+              help="Crop side = pad x max(box w, box h), around the box centre (2.0 leaves room for DZI).")
+@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True,
+              help="Radius of the Ball map's sphere, NOCS units.")
 @click.option("--half", is_flag=True, help="store coordinate channels as half floats")
-@click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True)
+@click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True,
+              help="Samples (instances) per tar shard.")
 @click.option("--num-shards", type=click.IntRange(1), default=1, show_default=True, help="partitions (array jobs)")
-@click.option("--shard-index", type=click.IntRange(0), default=0, show_default=True)
+@click.option("--shard-index", type=click.IntRange(0), default=0, show_default=True,
+              help="Which partition this run renders, 0 <= I < --num-shards.")
 @click.option("--resume", is_flag=True, help="re-render only missing/incomplete shards")
-def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, workers, map_size, rgb_size, pad,
-           ball_radius, half, shard_size, num_shards, shard_index, resume):
+@output_options
+def render(dataset, root, split, priors, cache_dir, derive, mug_meta, out, backend, workers, map_size, rgb_size,
+           pad, ball_radius, half, shard_size, num_shards, shard_index, resume, quiet, as_json):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
     from .maps import MapParams
     from .config import RenderConfig
+    from .preflight import check_priors_dir, require_instances
     from .run import run_render
     from .worker import prestart
 
     if shard_index >= num_shards:
         raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
+    check_priors_dir(priors)
+    workers = resolve_workers(workers)
+    progress = progress_enabled(quiet)
     prestart(backend, workers)  # the workers' imports overlap the reading of the split
     loaders = workers if backend == "raycast" else 1  # (GL runs spawn their workers later, fresh)
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out, loaders)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out, loaders, derive, progress)
+    require_instances(frames, reader_skips, derive)
     cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
                        backend=backend, workers=workers,
                        params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
-                       num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips)
+                       num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips,
+                       progress=progress)
     res = run_render(frames, cfg)
     for sk in res.skipped:
-        click.echo(f"skipped {sk['key']}: {sk['reason']}", err=True)
+        note(f"skipped {sk['key']}: {sk['reason']}", quiet)
     if res.shards_rendered and res.samples == 0:
         raise click.ClickException(f"no instance could be rendered (first reason: {res.skipped[0]['reason']})")
-    click.echo(f"{res.samples} samples in {len(res.shards_rendered)} new shards ({len(res.shards_kept)} kept) "
-               f"in {res.seconds:.1f} s = {res.rate:.1f} instances/s; {len(res.skipped)} skipped; "
-               f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}")
+    summary = {"samples": res.samples, "shards_rendered": res.shards_rendered, "shards_kept": res.shards_kept,
+               "skipped": len(res.skipped), "reader_skipped": len(reader_skips), "seconds": round(res.seconds, 3),
+               "instances_per_s": round(res.rate, 2), "manifest": res.manifest_path, "out": str(out)}
+    emit_summary(summary, f"{res.samples} samples in {len(res.shards_rendered)} new shards "
+                          f"({len(res.shards_kept)} kept) in {res.seconds:.1f} s = {res.rate:.1f} instances/s; "
+                          f"{len(res.skipped)} skipped; "
+                          f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}", as_json)
 
 
 @click.command("inspect", cls=Command)
@@ -100,8 +129,9 @@ def inspect(path, as_json):
 
 @click.command("preview", cls=Command)
 @click.argument("path", type=click.Path(exists=True))
-@click.option("--out", type=click.Path(dir_okay=False), required=True)
-@click.option("--n", type=click.IntRange(1), default=16, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="PNG file to write.")
+@click.option("--n", type=click.IntRange(1), default=16, show_default=True,
+              help="Samples (rows) to show: the first n, in shard-name then tar order; only these are read.")
 def preview(path, out, n):
     """Contact sheet, one row per sample: RGB | NOCS | IVFC | Ball | masks."""
     from .preview import contact_sheet
@@ -114,30 +144,40 @@ def preview(path, out, n):
 
 
 @click.command("export", cls=Command)
-@click.option("--format", "fmt", type=click.Choice(["givepose"]), default="givepose", show_default=True)
+@click.option("--format", "fmt", type=click.Choice(["givepose"]), default="givepose", show_default=True,
+              help="givepose: IVFC/<sub_path>_coor_<idx>.png beside GIVEPose's data lists.")
 @_with(_dataset_opts)
-@click.option("--out", type=click.Path(file_okay=False), required=True)
+@click.option("--out", type=click.Path(file_okay=False), required=True,
+              help="Output folder (outside the dataset root).")
 @comma_list_option("--maps", choices=cv.COORD_MAPS, what="map", default="ivfc", show_default=True,
                    help="comma list of maps")
-@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
-              help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
-@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
-def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, backend, ball_radius):
+@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True, help=_BACKEND_HELP)
+@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True,
+              help="Radius of the Ball map's sphere, NOCS units.")
+@output_options
+def export(fmt, dataset, root, split, priors, cache_dir, derive, mug_meta, out, maps, backend, ball_radius, quiet,
+           as_json):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
     from .export import export_givepose
     from .maps import MapParams
+    from .preflight import check_priors_dir, require_instances
     from ..prior.store import load_consensus
     from .worker import Worker
 
-    frames, _ = _open_frames(dataset, root, split, cache_dir, mug_meta, out)
+    check_priors_dir(priors)
+    progress = progress_enabled(quiet)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out, derive=derive,
+                                        progress=progress)
+    require_instances(frames, reader_skips, derive)
     try:
         for c in sorted({i.category for f in frames for i in f.instances}):
             load_consensus(Path(priors), c)
         w = Worker(backend, MapParams(map_size=16), Path(priors))
-        written, skipped = export_givepose(frames, root, w, out, maps, ball_radius)
+        written, skipped = export_givepose(frames, root, w, out, maps, ball_radius, progress=progress)
         w.close()
     except OSError as e:  # prior.store's PriorStoreError is one
         raise click.ClickException(str(e)) from None
     for key, reason in skipped:
-        click.echo(f"skipped {key}: {reason}", err=True)
-    click.echo(f"{len(written)} PNGs under {out}; {len(skipped)} skipped")
+        note(f"skipped {key}: {reason}", quiet)
+    emit_summary({"pngs": len(written), "skipped": len(skipped), "out": str(out)},
+                 f"{len(written)} PNGs under {out}; {len(skipped)} skipped", as_json)

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import click
 
-from ..cliutil import Command, comma_list_option
+from ..cliutil import (Command, OneOf, comma_list_option, emit_summary, output_options, progress_enabled, resolve_workers,
+                       workers_option)
 from .layouts import LAYOUTS, SCALES
 
 
@@ -28,22 +29,18 @@ def _check_out(out: Path, overwrite: bool) -> None:
 @click.command("synth", cls=Command)
 @click.option("--out", "out", required=True, type=click.Path(path_type=Path),
               help="Output root (created; must be empty unless --overwrite).")
-@click.option("--scale", default="small", show_default=True,
+@click.option("--scale", type=OneOf(SCALES, "scale"), default="small", show_default=True,
               help="tiny: a few frames per split (tests); small: demo; full: REAL275-sized.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed; the same seed gives identical files.")
 @comma_list_option("--layouts", "layouts", choices=LAYOUTS, what="layout", default=LAYOUTS, canonical=True,
                    show_default=True, help="Comma list of layouts to write.")
 @click.option("--overwrite", is_flag=True, help="Replace a non-empty --out.")
-@click.option("--workers", type=int, default=0, show_default=True,
-              help="Render processes (0 = auto: 1 for tiny, else up to 2); the files do not depend on it.")
-def synth(out: Path, scale: str, seed: int, layouts: tuple[str, ...], overwrite: bool, workers: int) -> None:
+@workers_option("Render processes", auto="1 for tiny, else one per CPU core, at most 8")
+@output_options
+def synth(out: Path, scale: str, seed: int, layouts: tuple[str, ...], overwrite: bool, workers, quiet: bool,
+          as_json: bool) -> None:
     """Synthetic NOCS-category meshes and RGB-D frames in the exact REAL275/CAMERA25/Wild6D layouts."""
-    if scale not in SCALES:
-        raise click.ClickException(f"--scale: unknown scale {scale!r}; expected one of {', '.join(SCALES)}")
-    if workers < 0:
-        raise click.ClickException(f"--workers: must be >= 0, got {workers}")
-    if workers == 0:
-        workers = 1 if scale == "tiny" else max(1, min(2, os.cpu_count() or 1))
+    workers = resolve_workers(workers, 1 if scale == "tiny" else None)
     from tqdm import tqdm
 
     from . import layouts as lay
@@ -57,7 +54,7 @@ def synth(out: Path, scale: str, seed: int, layouts: tuple[str, ...], overwrite:
     t0 = time.time()
     try:
         total = lay.n_frames(SCALES[scale], layouts)
-        with tqdm(total=total, desc="synth", unit="frame", disable=None) as bar:
+        with tqdm(total=total, desc="synth", unit="frame", disable=not progress_enabled(quiet)) as bar:
             info = lay.generate(tmp, scale, seed, layouts, progress=bar, workers=workers)
         old = None
         if out.exists():
@@ -71,5 +68,8 @@ def synth(out: Path, scale: str, seed: int, layouts: tuple[str, ...], overwrite:
         if isinstance(e, OSError):
             raise click.ClickException(f"{getattr(e, 'filename', None) or out}: {e.strerror or e}") from None
         raise
-    click.echo(f"synth: wrote {info['frames']} frames and {info['models']} models of {','.join(layouts)} to "
-               f"{out} in {time.time() - t0:.1f} s")
+    seconds = time.time() - t0
+    emit_summary({"frames": info["frames"], "models": info["models"], "layouts": list(layouts), "out": str(out),
+                  "seconds": round(seconds, 3)},
+                 f"synth: wrote {info['frames']} frames and {info['models']} models of {','.join(layouts)} to "
+                 f"{out} in {seconds:.1f} s", as_json)

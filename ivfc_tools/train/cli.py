@@ -8,7 +8,8 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import Command, Group, comma_list_option
+from ..cliutil import (Command, Group, comma_list_option, emit_summary, output_options, progress_enabled,
+                       resolve_workers, workers_option)
 from .model import ORACLES, VARIANTS
 from .trainer import PRESETS
 
@@ -17,17 +18,20 @@ _ERRORS = (ValueError, OSError)
 
 def _train_options(f):
     opts = [
-        click.option("--preset", type=click.Choice(sorted(PRESETS)), default="cpu-small", show_default=True),
+        click.option("--preset", type=click.Choice(sorted(PRESETS)), default="cpu-small", show_default=True,
+                     help="paper: ConvNeXt-base, 256 px, 300 epochs (GPU); cpu-small: reduced widths, 900 it."),
         click.option("--epochs", type=click.IntRange(1), default=None, help="Epochs (default: the preset's)."),
         click.option("--iters", type=click.IntRange(1), default=None, help="Total iterations (overrides --epochs)."),
-        click.option("--batch-size", type=click.IntRange(1), default=None),
-        click.option("--lr", type=float, default=None),
-        click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes."),
-        click.option("--seed", type=int, default=0, show_default=True),
+        click.option("--batch-size", type=click.IntRange(1), default=None, help="Batch size (default: the preset's)."),
+        click.option("--lr", type=float, default=None, help="Peak learning rate (default: the preset's)."),
+        workers_option("DataLoader worker processes, 0 = decode in this process", minimum=0,
+                       auto="the preset's: 8 for paper, 0 for cpu-small",
+                       output="samples do not depend on it; --resume needs the same count"),
+        click.option("--seed", type=int, default=0, show_default=True, help="Seed of initialization and data."),
         click.option("--pretrained", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Local timm/torchvision backbone state dict."),
         click.option("--resume", is_flag=True, help="Continue the checkpoint in --out exactly."),
-        click.option("--quiet", is_flag=True, help="No progress bar."),
+        output_options,
     ]
     for o in reversed(opts):
         f = o(f)
@@ -43,16 +47,21 @@ def _train_options(f):
               help="Train only the pose head on the ground-truth map (Fig. 4).")
 @_train_options
 def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, workers, seed, pretrained, resume,
-          quiet):
+          quiet, as_json):
     """Train GIVEPose on ivfc shards (checkpoints, log.jsonl and config.json in --out)."""
     from .trainer import TrainConfig, train as run_train
     try:
         run = run_train(TrainConfig(shards=shards, out=out, preset=preset, variant=variant, oracle=oracle,
-                                    epochs=epochs, iters=iters, batch_size=batch_size, lr=lr, workers=workers,
-                                    seed=seed, pretrained=pretrained), progress=not quiet, resume=resume)
+                                    epochs=epochs, iters=iters, batch_size=batch_size, lr=lr,
+                                    workers=resolve_workers(workers, None), seed=seed, pretrained=pretrained),
+                        progress=progress_enabled(quiet), resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
-    click.echo(f"run: {run} (checkpoint.pt, log.jsonl, config.json)")
+    from .trainer import read_log
+    log = read_log(run)
+    emit_summary({"run": str(run), "files": ["checkpoint.pt", "log.jsonl", "config.json"],
+                  "last_log": log[-1] if log else None},
+                 f"run: {run} (checkpoint.pt, log.jsonl, config.json)", as_json)
 
 
 @click.command("eval", cls=Command)
@@ -60,13 +69,14 @@ def train(shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, w
 @click.option("--shards", default=None, help="Test shards (with --checkpoint).")
 @click.option("--results", "results_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Evaluate the NOCS results pkls in this directory instead.")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="Report folder: results/, metrics.json, metrics.md, curves.png.")
 @click.option("--untrained", is_flag=True, help="Evaluate the checkpoint's network at initialization.")
 @click.option("--with-untrained", is_flag=True, help="Also evaluate it at initialization and show both rows.")
-@click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True)
-@click.option("--workers", type=click.IntRange(0), default=0, show_default=True)
-@click.option("--quiet", is_flag=True)
-def eval_(checkpoint, shards, results_dir, out, untrained, with_untrained, batch_size, workers, quiet):
+@click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True, help="Inference batch size.")
+@workers_option("DataLoader worker processes, 0 = decode in this process", minimum=0, auto="0")
+@output_options
+def eval_(checkpoint, shards, results_dir, out, untrained, with_untrained, batch_size, workers, quiet, as_json):
     """Evaluate a checkpoint on test shards (GT boxes, GT metric scale), or any NOCS results pkls (--results)."""
     from .evaluate import evaluate_checkpoint, evaluate_dir
     if (checkpoint is None) == (results_dir is None):
@@ -76,19 +86,23 @@ def eval_(checkpoint, shards, results_dir, out, untrained, with_untrained, batch
     try:
         if checkpoint is not None:
             m = evaluate_checkpoint(checkpoint, shards, out, untrained=untrained, batch_size=batch_size,
-                                    workers=workers, progress=not quiet, with_untrained=with_untrained)
+                                    workers=resolve_workers(workers, 0), progress=progress_enabled(quiet),
+                                    with_untrained=with_untrained)
         else:
             m = evaluate_dir(results_dir, out)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
     mean = m["scale_agnostic"]["mean"]
-    click.echo("  ".join(f"{k} {v:.1f}" for k, v in mean.items() if v is not None))
+    lines = ["  ".join(f"{k} {v:.1f}" for k, v in mean.items() if v is not None)]
+    rows = {}
     if "instance_accuracy" in m:
         rows = json.loads((Path(out) / "instances.json").read_text())
         for name, acc in rows.items():
-            click.echo(f"all-instance accuracy ({name}, n={acc['n']}): " + "  ".join(
+            lines.append(f"all-instance accuracy ({name}, n={acc['n']}): " + "  ".join(
                 f"{k} {v:.1f}" for k, v in acc.items() if k != "n"))
-    click.echo(f"report: {out}/metrics.md, metrics.json, curves.png")
+    lines.append(f"report: {out}/metrics.md, metrics.json, curves.png")
+    emit_summary({"out": str(out), "scale_agnostic_mean": mean, "absolute_mean": m.get("absolute", {}).get("mean"),
+                  "instance_accuracy": rows}, "\n".join(lines), as_json)
 
 
 @click.group("experiment", cls=Group)
@@ -96,19 +110,23 @@ def experiment():
     """Experiments from the paper."""
 
 
-@experiment.command("oracle")
+@experiment.command("oracle", short_help="Pose head alone on GT NOCS vs IVFC vs Ball maps (paper Fig. 4).")
 @click.option("--shards", required=True, help="Training shards.")
 @click.option("--test", required=True, help="Test shards.")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="Folder of the runs (one per map), oracle.md, oracle.png, oracle.json.")
 @comma_list_option("--maps", choices=cv.COORD_MAPS, what="map", default=cv.COORD_MAPS, show_default=True,
                    help="Comma-separated GT maps to compare.")
 @_train_options
-def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, workers, seed, pretrained, resume, quiet):
+def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, workers, seed, pretrained, resume, quiet,
+           as_json):
     """Fig. 4: pose head alone on GT NOCS vs IVFC vs Ball maps, same budget; table and plot in --out."""
     from .experiment import run_oracle
     try:
-        run_oracle(shards, test, out, maps=maps, progress=not quiet, preset=preset, epochs=epochs, iters=iters,
-                   batch_size=batch_size, lr=lr, workers=workers, seed=seed, resume=resume)
+        metrics = run_oracle(shards, test, out, maps=maps, progress=progress_enabled(quiet), preset=preset,
+                             epochs=epochs, iters=iters, batch_size=batch_size, lr=lr,
+                             workers=resolve_workers(workers, None), seed=seed, resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
-    click.echo(f"oracle comparison: {out}/oracle.md, oracle.png, oracle.json")
+    emit_summary({"out": str(out), "scale_agnostic_mean": {k: v["scale_agnostic"]["mean"] for k, v in metrics.items()}},
+                 f"oracle comparison: {out}/oracle.md, oracle.png, oracle.json", as_json)
