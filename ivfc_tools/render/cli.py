@@ -12,21 +12,6 @@ from ..cliutil import (Command, cache_dir_option, comma_list_option, emit_summar
 from .backends import BACKENDS
 
 
-def _open_frames(dataset, root, split, cache_dir, mug_meta, out, workers: int = 1, derive: bool = False,
-                 progress: bool = True):
-    """(frames, reader skips) of a split, read by ``workers`` processes (deriving missing labels into
-    ``cache_dir`` with ``derive``); DatasetError on failure, or if ``out`` or ``cache_dir`` lies inside the
-    dataset root."""
-    from ..datasets import open_dataset, require_outside
-
-    require_outside(out, root)
-    if cache_dir is not None:
-        require_outside(cache_dir, root)
-    ds = open_dataset(dataset, root, split, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta)
-    frames = list(ds.frames(progress=progress, workers=workers))
-    return frames, list(ds.skipped)
-
-
 _BACKEND_HELP = "raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)"
 
 _dataset_opts = [
@@ -79,33 +64,20 @@ def _with(opts):
 def render(dataset, root, split, priors, cache_dir, derive, mug_meta, out, backend, workers, map_size, rgb_size,
            pad, ball_radius, half, shard_size, num_shards, shard_index, resume, quiet, as_json):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
-    from .maps import MapParams
-    from .config import RenderConfig
-    from .preflight import check_priors_dir, require_instances
-    from .run import run_render
-    from .worker import prestart
+    from .split import render_split
 
     if shard_index >= num_shards:
         raise click.BadParameter(f"must be < --num-shards ({num_shards})", param_hint="--shard-index")
-    check_priors_dir(priors)
-    workers = resolve_workers(workers)
-    progress = progress_enabled(quiet)
-    prestart(backend, workers)  # the workers' imports overlap the reading of the split
-    loaders = workers if backend == "raycast" else 1  # (GL runs spawn their workers later, fresh)
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out, loaders, derive, progress)
-    require_instances(frames, reader_skips, derive)
-    cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
-                       backend=backend, workers=workers,
-                       params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
-                       num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips,
-                       progress=progress)
-    res = run_render(frames, cfg)
+    res = render_split(dataset, root, split, priors, out, cache_dir=cache_dir, derive=derive, mug_meta=mug_meta,
+                       backend=backend, workers=resolve_workers(workers), map_size=map_size, rgb_size=rgb_size,
+                       pad=pad, ball_radius=ball_radius, half=half, shard_size=shard_size, num_shards=num_shards,
+                       shard_index=shard_index, resume=resume, progress=progress_enabled(quiet))
     for sk in res.skipped:
         note(f"skipped {sk['key']}: {sk['reason']}", quiet)
     if res.shards_rendered and res.samples == 0:
         raise click.ClickException(f"no instance could be rendered (first reason: {res.skipped[0]['reason']})")
     summary = {"samples": res.samples, "shards_rendered": res.shards_rendered, "shards_kept": res.shards_kept,
-               "skipped": len(res.skipped), "reader_skipped": len(reader_skips), "seconds": round(res.seconds, 3),
+               "skipped": len(res.skipped), "seconds": round(res.seconds, 3),
                "instances_per_s": round(res.rate, 2), "manifest": res.manifest_path, "out": str(out)}
     emit_summary(summary, f"{res.samples} samples in {len(res.shards_rendered)} new shards "
                           f"({len(res.shards_kept)} kept) in {res.seconds:.1f} s = {res.rate:.1f} instances/s; "
@@ -161,13 +133,14 @@ def export(fmt, dataset, root, split, priors, cache_dir, derive, mug_meta, out, 
     from .export import export_givepose
     from .maps import MapParams
     from .preflight import check_priors_dir, require_instances
+    from .split import read_split
     from ..prior.store import load_consensus
     from .worker import Worker
 
     check_priors_dir(priors)
     progress = progress_enabled(quiet)
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out, derive=derive,
-                                        progress=progress)
+    frames, reader_skips = read_split(dataset, root, split, out, cache_dir=cache_dir, derive=derive,
+                                      mug_meta=mug_meta, progress=progress)
     require_instances(frames, reader_skips, derive)
     try:
         for c in sorted({i.category for f in frames for i in f.instances}):

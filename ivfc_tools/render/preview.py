@@ -29,11 +29,11 @@ def iter_samples(path, n: int):
     k = 0
     for tar in tars:
         for key, members in iter_shard(tar):
-            if k >= n:
-                return
             smp = decode_members(members, f"{tar}: sample {key}")
             yield smp.channels, smp.meta, smp.rgb
             k += 1
+            if k >= n:  # stop before the next sample is read
+                return
 
 
 def coord_image(ch: dict, m: str) -> np.ndarray:

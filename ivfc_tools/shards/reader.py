@@ -89,3 +89,28 @@ def decode_members(members: dict[str, bytes], where: str) -> Sample:
     except Exception as e:  # EXR or PNG decoding
         raise ShardError(f"{where}: cannot decode ({e})") from None
     return Sample(meta, channels, rgb)
+
+
+def shard_paths(path) -> list:
+    """``path`` itself if it is a file, else the ``*.tar`` shards of the folder in name order; ShardError if none."""
+    from pathlib import Path
+
+    p = Path(path)
+    tars = sorted(p.glob("*.tar")) if p.is_dir() else [p]
+    if not tars or not tars[0].exists():
+        raise ShardError(f"{p}: no shards (*.tar) found")
+    return tars
+
+
+def iter_samples(path, limit: int | None = None) -> Iterator[Sample]:
+    """Decoded :class:`Sample` s (meta, channels name -> (h, w) float32, rgb (h, w, 3) uint8) of a shard or of
+    every shard of a render folder, in shard-name then tar order; at most ``limit``, and only those are read."""
+    if limit is not None and limit <= 0:
+        return
+    k = 0
+    for tar in shard_paths(path):
+        for key, members in iter_shard(tar):
+            yield decode_members(members, f"{tar}: sample {key}")
+            k += 1
+            if limit is not None and k >= limit:
+                return
