@@ -3,7 +3,6 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from .. import conventions as cv
 from . import SPLITS, open_dataset
@@ -22,8 +21,6 @@ class SplitReport:
     instances: Counter = field(default_factory=Counter)
     sources: Counter = field(default_factory=Counter)
     skipped: list[Skip] = field(default_factory=list)
-    missing_models: set = field(default_factory=set)
-    """model files named by usable instances that do not exist (a render skips those instances)"""
 
     @property
     def errors(self) -> list[Skip]:
@@ -44,8 +41,6 @@ def check_split(name: str, root, split: str, progress: bool = False, **opts) -> 
             rep.sources[fr.label_source] += 1
             for inst in fr.instances:
                 rep.instances[inst.category] += 1
-                if inst.model_path is not None and not Path(inst.model_path).is_file():
-                    rep.missing_models.add(str(inst.model_path))
         rep.skipped = list(ds.skipped)
     except DatasetError as e:
         rep.skipped.append(Skip(e.path, e.problem, "error"))
@@ -59,18 +54,17 @@ def check_dataset(name: str, root, splits=None, progress: bool = False, **opts) 
 
 def render_needs(rep: SplitReport, derive: bool = False) -> list[str]:
     """What is missing for ``ivfc render`` of this split to render every instance (empty: nothing), one line
-    each: broken files, unlabelled frames (and the remedy), missing model files, no instance at all."""
+    each: broken or missing files (model files included), unlabelled frames and the remedy, no instance at all."""
     needs = []
     if rep.errors:
-        needs.append(f"{len(rep.errors)} broken file(s) listed under errors (their frames or instances are skipped)")
+        e = rep.errors[0]
+        needs.append(f"{len(rep.errors)} broken or missing file(s) (those frames or instances are skipped), first: "
+                     f"{e.path}: {e.reason}")
     unl = rep.by_kind("unlabelled")
     if unl and not derive:
         needs.append(f"labels for {len(unl)} frame(s): `ivfc render --derive --cache-dir C`, or "
                      f"`ivfc datasets labels --derive --cache-dir C` first and `--cache-dir C` (or SPD's _label.pkl "
                      f"files in the split)")
-    if rep.missing_models:
-        first = sorted(rep.missing_models)[0]
-        needs.append(f"{len(rep.missing_models)} model file(s), e.g. {first} (obj_models/ of the release)")
     if not sum(rep.instances.values()) and not (unl and not derive):
         needs.append("an annotated instance: the split yields none")
     return needs
@@ -82,7 +76,7 @@ def report_dict(rep: SplitReport, derive: bool = False) -> dict:
             "instances": dict(rep.instances), "label_sources": dict(rep.sources),
             "skipped": {k: len(rep.by_kind(k)) for k in ("error", "filter", "unlabelled", "fixed")},
             "errors": [{"path": str(s.path), "reason": s.reason} for s in rep.errors],
-            "missing_models": sorted(rep.missing_models), "render_needs": render_needs(rep, derive)}
+            "render_needs": render_needs(rep, derive)}
 
 
 def _reason_class(reason: str) -> str:
