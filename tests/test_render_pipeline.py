@@ -254,12 +254,12 @@ def test_export_givepose_pngs(data, tmp_path):
 def test_cli_fails_when_nothing_can_be_rendered(data, tmp_path, monkeypatch):
     import copy
 
-    from ivfc_tools.render import cli as rcli
+    from ivfc_tools.render import cli as rcli, split
 
     root, frames = data
     fr = copy.deepcopy(frames[:1])
     fr[0].color_path = tmp_path / "missing_color.png"
-    monkeypatch.setattr(rcli, "_open_frames", lambda *a: (fr, []))
+    monkeypatch.setattr(split, "read_split", lambda *a, **kw: (fr, []))
     r = CliRunner().invoke(rcli.render, ["--dataset", "real275", "--root", str(root), "--split", "test", "--priors",
                                          str(root / "PRIORS"), "--out", str(tmp_path / "o"), "--map-size", "32"])
     assert r.exit_code != 0 and "no instance could be rendered" in r.output and "missing_color.png" in r.output

@@ -73,7 +73,8 @@ def test_cli_errors_are_one_line(synth, tmp_path):
     root, data, priors = synth
     r = CliRunner().invoke(render, ["--dataset", "real275", "--root", str(data), "--split", "test", "--priors",
                                     str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
-    assert r.exit_code != 0 and "consensus" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 1 and r.output.strip().splitlines() == [
+        f"Error: {tmp_path / 'nope'}: --priors is not a directory (the output folder of ivfc build-prior)"]
     r = CliRunner().invoke(render, ["--dataset", "real275", "--root", str(data), "--split", "nosuch", "--priors",
                                     str(priors), "--out", str(tmp_path / "o2")])
     assert r.exit_code != 0 and "Traceback" not in r.output
