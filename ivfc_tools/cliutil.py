@@ -166,10 +166,11 @@ def workers_option(what: str, minimum: int = 1, auto: str = "one per CPU core, a
                         help=f"{what} (auto: {auto}); {output}.")
 
 
-def resolve_workers(value, auto: int | None = None) -> int:
-    """``--workers`` value -> a count: ``'auto'`` -> ``auto`` (default :func:`auto_workers`), an int unchanged."""
+def resolve_workers(value, auto=auto_workers):
+    """``--workers`` value -> a count: ``'auto'`` -> ``auto`` (called if callable: by default :func:`auto_workers`;
+    ``None`` for "the preset's"), an int unchanged."""
     if value == "auto":
-        return auto_workers() if auto is None else auto
+        return auto() if callable(auto) else auto
     return int(value)
 
 

@@ -79,6 +79,7 @@ def test_workers_type_and_resolution():
             w.convert(bad, None, None)
     assert cliutil.Workers(minimum=0).convert("0", None, None) == 0
     assert cliutil.resolve_workers(5) == 5 and cliutil.resolve_workers("auto", 0) == 0
+    assert cliutil.resolve_workers("auto", None) is None and cliutil.resolve_workers(0, None) == 0
     assert 1 <= cliutil.resolve_workers("auto") <= cliutil.AUTO_WORKERS_MAX
 
 

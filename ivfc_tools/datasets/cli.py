@@ -75,7 +75,7 @@ def labels(dataset, root, mug_meta, labels_in_mug_frame, split, derive, cache_di
     assert isinstance(ds, NocsDataset)
     counts = cache_labels(ds, progress=progress_enabled(quiet), workers=resolve_workers(workers))
     for s in ds.skipped:
-        note(f"  {s.kind}: {s.path}: {s.reason}", quiet or as_json)
+        note(f"  {s.kind}: {s.path}: {s.reason}", quiet)
     emit_summary({**counts, "cache_dir": str(cache_dir), "skipped": len(ds.skipped)},
                  ", ".join(f"{k} {v}" for k, v in counts.items()), as_json)
     if counts["failed"]:

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import click
 
-from ..cliutil import (Command, OneOf, comma_list_option, emit_summary, output_options, progress_enabled,
-                       resolve_workers, workers_option)
+from ..cliutil import (Command, OneOf, auto_workers, comma_list_option, emit_summary, output_options,
+                       progress_enabled, resolve_workers, workers_option)
 from .layouts import LAYOUTS, SCALES
 
 
@@ -26,7 +26,7 @@ def synth(out: Path, scale: str, seed: int, layouts: tuple[str, ...], overwrite:
     """Synthetic NOCS-category meshes and RGB-D frames in the exact REAL275/CAMERA25/Wild6D layouts."""
     from .write import write_synth
 
-    n = resolve_workers(workers, 1 if scale == "tiny" else None)
+    n = resolve_workers(workers, 1 if scale == "tiny" else auto_workers)
     info = write_synth(out, scale, seed, layouts, overwrite, n, progress_enabled(quiet))
     emit_summary({**info, "layouts": list(layouts), "seconds": round(info["seconds"], 3)},
                  f"synth: wrote {info['frames']} frames and {info['models']} models of {','.join(layouts)} to "
