@@ -76,13 +76,16 @@ def test_import_spd_without_torch_or_matplotlib(monkeypatch, tmp_path):
     assert json.loads((tmp_path / "manifest.json").read_text()) == manifest
 
 
-def test_preview_without_matplotlib(monkeypatch, tmp_path):
-    from ivfc_tools.render.preview import contact_sheet
+def test_preview_without_matplotlib(monkeypatch):
+    """The contact sheet is drawn with Pillow: without matplotlib it only falls back to Pillow's own font."""
+    from PIL import ImageDraw, Image
+
+    from ivfc_tools.render.preview import font
 
     _absent(monkeypatch, "matplotlib")
-    with pytest.raises(MissingExtra, match=r"^ivfc preview needs matplotlib, .*: pip install 'ivfc\[plots\]'$"):
-        contact_sheet(tmp_path, tmp_path / "sheet.png")
-    assert not (tmp_path / "sheet.png").exists()
+    img = Image.new("RGB", (80, 30))
+    ImageDraw.Draw(img).text((2, 2), "mug", font=font(20), fill=(255, 255, 255))
+    assert img.getbbox() is not None  # the text was drawn
 
 
 def test_gl_without_pyrender(monkeypatch):

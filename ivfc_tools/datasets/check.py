@@ -52,6 +52,33 @@ def check_dataset(name: str, root, splits=None, progress: bool = False, **opts) 
     return [check_split(name, root, s, progress, **opts) for s in (splits or SPLITS[name])]
 
 
+def render_needs(rep: SplitReport, derive: bool = False) -> list[str]:
+    """What is missing for ``ivfc render`` of this split to render every instance (empty: nothing), one line
+    each: broken or missing files (model files included), unlabelled frames and the remedy, no instance at all."""
+    needs = []
+    if rep.errors:
+        e = rep.errors[0]
+        needs.append(f"{len(rep.errors)} broken or missing file(s) (those frames or instances are skipped), first: "
+                     f"{e.path}: {e.reason}")
+    unl = rep.by_kind("unlabelled")
+    if unl and not derive:
+        needs.append(f"labels for {len(unl)} frame(s): `ivfc render --derive --cache-dir C`, or "
+                     f"`ivfc datasets labels --derive --cache-dir C` first and `--cache-dir C` (or SPD's _label.pkl "
+                     f"files in the split)")
+    if not sum(rep.instances.values()) and not (unl and not derive):
+        needs.append("an annotated instance: the split yields none")
+    return needs
+
+
+def report_dict(rep: SplitReport, derive: bool = False) -> dict:
+    """The report as JSON-ready data (``ivfc datasets check --json``)."""
+    return {"dataset": rep.dataset, "split": rep.split, "listed": rep.listed, "frames": rep.frames,
+            "instances": dict(rep.instances), "label_sources": dict(rep.sources),
+            "skipped": {k: len(rep.by_kind(k)) for k in ("error", "filter", "unlabelled", "fixed")},
+            "errors": [{"path": str(s.path), "reason": s.reason} for s in rep.errors],
+            "render_needs": render_needs(rep, derive)}
+
+
 def _reason_class(reason: str) -> str:
     """Group similar reasons: digits -> '#'."""
     import re
@@ -59,8 +86,9 @@ def _reason_class(reason: str) -> str:
     return re.sub(r"\d+(\.\d+)?", "#", reason)
 
 
-def format_report(reports: list[SplitReport], examples: int = 3) -> str:
-    """Human-readable text: per split counts, every error on its own line, filters grouped with examples."""
+def format_report(reports: list[SplitReport], examples: int = 3, derive: bool = False) -> str:
+    """Human-readable text: per split counts, every error on its own line, filters grouped with examples, and
+    what a render of the split still needs (:func:`render_needs`)."""
     lines = []
     for r in reports:
         cats = ", ".join(f"{c} {r.instances[c]}" for c in cv.CATEGORIES if r.instances[c]) or "none"
@@ -83,4 +111,7 @@ def format_report(reports: list[SplitReport], examples: int = 3) -> str:
         if errs:
             lines.append(f"  errors: {len(errs)}")
             lines.extend(f"    ERROR {s.path}: {s.reason}" for s in errs)
+        needs = render_needs(r, derive)
+        lines.append("  render: ready" if not needs else "  render needs:")
+        lines.extend(f"    - {n}" for n in needs)
     return "\n".join(lines)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from ..cliutil import Command, comma_list_option
+from ..cliutil import Command, comma_list_option, emit_summary, note, output_options, progress_enabled
 from ..conventions import CATEGORIES
 from ..extras import available, install_hint
 
@@ -25,7 +25,8 @@ from ..extras import available, install_hint
               help="SPD mean_points_emb.npy (6x1024x3, order bottle,bowl,camera,can,laptop,mug).")
 @click.option("--points", "n_points", type=click.IntRange(16, 100000), default=1024, show_default=True,
               help="Points per prior.")
-@click.option("--poisson-depth", type=click.IntRange(4, 12), default=8, show_default=True)
+@click.option("--poisson-depth", type=click.IntRange(4, 12), default=8, show_default=True,
+              help="Screened Poisson octree depth of the consensus mesh.")
 @click.option("--recon", type=click.Choice(["open3d", "pymeshlab"]), default="open3d", show_default=True,
               help="Poisson implementation (both screened Poisson, single-threaded, deterministic).")
 @click.option("--epochs", type=click.IntRange(1, None), default=None,
@@ -34,7 +35,7 @@ from ..extras import available, install_hint
               help="spd-ae Adam learning rate (SPD: 1e-4 on ShapeNet; ~1e-3 for a few dozen shapes).")
 @click.option("--ae-width", type=click.FloatRange(0.05, 4.0), default=1.0, show_default=True,
               help="spd-ae hidden-layer width factor (1.0 = SPD's layer sizes; smaller trains faster on CPU).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of sampling and training.")
 @click.option("--mug-frame", type=click.Choice(["nocs", "spd"]), default="nocs", show_default=True,
               help="Frame of an imported SPD mug prior. SPD's mug prior lives in SPD's re-centred mug frame "
                    "(mug_meta: origin on the body axis). nocs: re-centre it to the NOCS bbox frame (bbox centre "
@@ -46,8 +47,9 @@ from ..extras import available, install_hint
               help="Accept consensus meshes that miss their expected topology or the fidelity tolerance (a warning "
                    "instead of exit 1).")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
+@output_options
 def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_depth, recon, epochs, ae_lr,
-                ae_width, seed, mug_frame, category_map, allow_topology, out):
+                ae_width, seed, mug_frame, category_map, allow_topology, out, quiet, as_json):
     """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
@@ -61,7 +63,8 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
         manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=categories,
                                 spd_file=spd_file, n_points=n_points, poisson_depth=poisson_depth, recon=recon,
                                 epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width,
-                                allow_topology=allow_topology, category_map=category_map)
+                                allow_topology=allow_topology, category_map=category_map,
+                                progress=progress_enabled(quiet))
         failure = None
     except PriorCheckError as e:
         manifest, failure = e.manifest, e
@@ -69,14 +72,23 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
         raise click.ClickException(" ".join(str(e).split())) from None
     if not manifest["categories"]:
         raise click.ClickException(f"{meshes}: no category has a usable mesh")
-    click.echo(check_table(manifest))
+    note(check_table(manifest), quiet)
     for c, r in manifest["categories"].items():
         if r["failures"] and allow_topology:
             click.echo(f"Warning: {c}: accepted by --allow-topology: {', '.join(r['failures'])}", err=True)
     if not available("matplotlib"):
-        click.echo(f"preview.png not written (needs matplotlib): {install_hint('matplotlib')}", err=True)
+        note(f"preview.png not written (needs matplotlib): {install_hint('matplotlib')}", quiet)
+    if manifest["categories_without_prior"]:
+        note(f"no usable meshes: {', '.join(manifest['categories_without_prior'])}", quiet)
+    keys = ("instances_used", "instances_skipped", "watertight", "manifold", "genus", "failures")
+    cats = {c: {k: r.get(k) for k in keys} for c, r in manifest["categories"].items()}
     if failure is not None:
         raise click.ClickException(" ".join(str(failure).split()))
+    emit_summary({"out": str(out), "method": method, "categories": cats,
+                  "categories_without_prior": manifest["categories_without_prior"]},
+                 "\n".join(f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
+                           f"watertight={r['watertight']} manifold={r['manifold']}" for c, r in cats.items()),
+                 as_json)
 
 
 def check_table(manifest: dict) -> str:

@@ -7,30 +7,24 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import Command, Group, comma_list_option
+from ..cliutil import (Command, Group, cache_dir_option, comma_list_option, emit_summary, note, output_options,
+                       progress_enabled, resolve_workers, workers_option)
 from .backends import BACKENDS
 
 
-def _open_frames(dataset, root, split, cache_dir, mug_meta, out, workers: int = 1, labels_in_mug_frame: bool = False,
-                 names=None, verify: bool = True):
-    """(frames, reader skips) of a split (``names``: only these frames), read by ``workers`` processes
-    (``verify``: decode the depth of frames with an SPD label too); DatasetError on failure, or if ``out`` lies
-    inside the dataset root."""
-    from ..datasets import open_dataset, require_outside
-
-    require_outside(out, root)
-    ds = open_dataset(dataset, root, split, cache_dir=cache_dir, mug_meta=mug_meta,
-                      labels_in_mug_frame=labels_in_mug_frame, verify_depth=verify)
-    frames = list(ds.frames(progress=True, workers=workers, names=names))
-    return frames, list(ds.skipped)
-
+_BACKEND_HELP = "raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)"
 
 _dataset_opts = [
-    click.option("--dataset", type=click.Choice(cv.DATASETS), required=True),
-    click.option("--root", type=click.Path(exists=True, file_okay=False), required=True, help="dataset root"),
-    click.option("--split", required=True),
-    click.option("--priors", type=click.Path(file_okay=False), required=True, help="output of ivfc build-prior"),
-    click.option("--cache-dir", type=click.Path(file_okay=False), default=None, help="derived labels cache"),
+    click.option("--dataset", type=click.Choice(cv.DATASETS), required=True, help="Dataset layout of --root."),
+    click.option("--root", type=click.Path(exists=True, file_okay=False), required=True,
+                 help="Dataset root (see README, Using the real datasets)."),
+    click.option("--split", required=True, help="Split: real275 train|test, camera25 train|val, wild6d test."),
+    click.option("--priors", type=click.Path(file_okay=False), required=True,
+                 help="Output folder of ivfc build-prior (checked before the split is read)."),
+    cache_dir_option(),
+    click.option("--derive", is_flag=True,
+                 help="Derive labels of frames with no _label.pkl, gts or cached label (RANSAC Umeyama, "
+                      "coord vs depth) while reading; cached under --cache-dir when given."),
     click.option("--mug-meta", type=click.Path(exists=True, dir_okay=False), default=None,
                  help="SPD mug_meta.pkl: mugs in SPD's re-centred frame"),
     click.option("--labels-in-mug-frame", is_flag=True,
@@ -64,45 +58,53 @@ def _env_shard_index() -> int | None:
 
 
 _dataset_opts_optional = [
-    click.option("--dataset", type=click.Choice(cv.DATASETS), help="[required]"),
-    click.option("--root", type=click.Path(exists=True, file_okay=False), help="dataset root [required]"),
-    click.option("--split", help="[required]"),
-    click.option("--priors", type=click.Path(file_okay=False), help="output of ivfc build-prior [required]"),
+    click.option("--dataset", type=click.Choice(cv.DATASETS), help="Dataset layout of --root [required]."),
+    click.option("--root", type=click.Path(exists=True, file_okay=False),
+                 help="Dataset root (see README, Using the real datasets) [required]."),
+    click.option("--split", help="Split: real275 train|test, camera25 train|val, wild6d test [required]."),
+    click.option("--priors", type=click.Path(file_okay=False),
+                 help="Output folder of ivfc build-prior, checked before the split is read [required]."),
     *_dataset_opts[4:],
 ]
 
 
 @click.group("render", cls=Group, invoke_without_command=True, subcommand_metavar="[finalize OUT]")
 @_with(_dataset_opts_optional)
-@click.option("--out", type=click.Path(file_okay=False), help="[required]")
-@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
-              help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
-@click.option("--workers", type=click.IntRange(1), default=1, show_default=True)
-@click.option("--map-size", type=click.IntRange(8), default=128, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False),
+              help="Output folder of the shards and manifest.json (outside the dataset root) [required].")
+@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True, help=_BACKEND_HELP)
+@workers_option("Processes reading the split and rendering")
+@click.option("--map-size", type=click.IntRange(8), default=128, show_default=True,
+              help="Side of the square NOCS / IVFC / Ball maps, px.")
 @click.option("--rgb-size", type=click.IntRange(8), default=576, show_default=True,
-              help="side of the stored RGB crop; 576 at --pad 2.5 is never upsampled to a 256 px DZI input")
+              help="Side of the stored RGB crop, px; 576 at --pad 2.5 is never upsampled to a 256 px DZI input.")
 @click.option("--pad", type=click.FloatRange(min=0.1), default=2.5, show_default=True,
-              help="stored crop side / max(bbox w, h); >= 2.375 holds every DZI crop (scale 1.25, shift 0.25)")
-@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
-@click.option("--half", is_flag=True, help="store coordinate channels as half floats")
-@click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True)
-@click.option("--num-shards", type=click.IntRange(1), default=1, show_default=True, help="partitions (array jobs)")
+              help="Crop side = pad x max(box w, h) around the box centre; >= 2.375 holds every DZI crop "
+                   "(scale 1.25, shift 0.25).")
+@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True,
+              help="Radius of the Ball map's sphere, NOCS units.")
+@click.option("--half", is_flag=True, help="Store coordinate channels as half floats.")
+@click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True,
+              help="Samples (instances) per tar shard.")
+@click.option("--num-shards", type=click.IntRange(1), default=1, show_default=True,
+              help="Partitions (array jobs): this run renders the shards j with j % K == --shard-index.")
 @click.option("--shard-index", type=click.IntRange(0), default=None,
-              help="this partition [default: $SLURM_ARRAY_TASK_ID - $SLURM_ARRAY_TASK_MIN, $JOB_COMPLETION_INDEX, 0]")
-@click.option("--resume", is_flag=True, help="re-render only missing/incomplete shards")
+              help="This partition [default: $SLURM_ARRAY_TASK_ID - $SLURM_ARRAY_TASK_MIN, $JOB_COMPLETION_INDEX, 0]")
+@click.option("--resume", is_flag=True, help="Re-render only missing or incomplete shards.")
 @click.option("--plan-only", is_flag=True,
-              help="read the split once, write OUT/plan.json and stop; later runs with the same options read "
-                   "only the frames of their own shards")
+              help="Read the split once, write OUT/plan.json and stop; later runs with the same options read "
+                   "only the frames of their own shards.")
 @click.option("--verify", is_flag=True,
-              help="decode the depth of frames that have an SPD _label.pkl too (its filters were applied when it "
-                   "was written; without --verify the reader pass is ~5x cheaper)")
+              help="Decode the depth of frames that have an SPD _label.pkl too (its filters were applied when it "
+                   "was written; without --verify the reader pass is ~5x cheaper).")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-              help="ray: one Ray task per shard (pip install 'ivfc[ray]'); OUT must be seen by every node")
-@click.option("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray)")
+              help="ray: one Ray task per shard (pip install 'ivfc[ray]'); OUT must be seen by every node.")
+@click.option("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray).")
+@output_options
 @click.pass_context
-def render(ctx, dataset, root, split, priors, cache_dir, mug_meta, labels_in_mug_frame, out, backend, workers,
-           map_size, rgb_size, pad, ball_radius, half, shard_size, num_shards, shard_index, resume, plan_only, verify,
-           executor, ray_address):
+def render(ctx, dataset, root, split, priors, cache_dir, derive, mug_meta, labels_in_mug_frame, out, backend,
+           workers, map_size, rgb_size, pad, ball_radius, half, shard_size, num_shards, shard_index, resume,
+           plan_only, verify, executor, ray_address, quiet, as_json):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards.
 
     ``ivfc render finalize OUT`` merges the partition manifests of a cluster render."""
@@ -112,50 +114,33 @@ def render(ctx, dataset, root, split, priors, cache_dir, mug_meta, labels_in_mug
                                      ("out", out)) if v is None]
     if missing:
         raise click.UsageError(f"missing option(s) {', '.join(missing)}", ctx)
-    from .config import RenderConfig
-    from .maps import MapParams
-    from .planfile import frames_of, read_plan
-    from .run import run_render, write_render_plan
-    from .worker import prestart
+    from .split import plan_split, render_split
 
     if shard_index is None:
         shard_index = _env_shard_index() or 0
     if shard_index >= num_shards:
         raise click.BadParameter(f"{shard_index} must be < --num-shards ({num_shards})", param_hint="--shard-index")
-    plan = None if plan_only else read_plan(Path(out))
-    names = None
-    if plan is not None:  # only the frames of this partition's shards
-        names = frames_of(plan, [j for j in range(len(plan["shards"])) if j % num_shards == shard_index])
-    if executor == "local":
-        prestart(backend, workers)  # the workers' imports overlap the reading of the split
-    loaders = workers if backend == "raycast" and executor == "local" else 1  # (GL runs spawn their workers later)
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out, loaders, labels_in_mug_frame,
-                                        names, verify)
-    if plan is not None:
-        n_all = len({name for sh in plan["shards"] for name, _ in sh["frames"]})
-        click.echo(f"plan.json: read {len(names)} of {n_all} planned frames (shards {shard_index} mod {num_shards})",
-                   err=True)
-    cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
-                       backend=backend, workers=workers,
-                       params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
-                       num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips)
+    kw = dict(cache_dir=cache_dir, derive=derive, mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame,
+              backend=backend, workers=resolve_workers(workers), map_size=map_size, rgb_size=rgb_size, pad=pad,
+              ball_radius=ball_radius, half=half, shard_size=shard_size, num_shards=num_shards,
+              shard_index=shard_index, resume=resume, verify=verify, executor=executor,
+              progress=progress_enabled(quiet))
     if plan_only:
-        path = write_render_plan(frames, cfg)
-        click.echo(f"plan of {sum(len(f.instances) for f in frames)} instances -> {path}")
+        path, n = plan_split(dataset, root, split, priors, out, **kw)
+        emit_summary({"plan": str(path), "instances": n}, f"plan of {n} instances -> {path}", as_json)
         return
-    run_exec = None
-    if executor == "ray":
-        from .ray_executor import RayExecutor
-
-        run_exec = RayExecutor(ray_address)
-    res = run_render(frames, cfg, plan=plan, executor=run_exec)
+    res = render_split(dataset, root, split, priors, out, ray_address=ray_address, **kw)
     for sk in res.skipped:
-        click.echo(f"skipped {sk['key']}: {sk['reason']}", err=True)
+        note(f"skipped {sk['key']}: {sk['reason']}", quiet)
     if res.shards_rendered and res.samples == 0:
         raise click.ClickException(f"no instance could be rendered (first reason: {res.skipped[0]['reason']})")
-    click.echo(f"{res.samples} samples in {len(res.shards_rendered)} new shards ({len(res.shards_kept)} kept) "
-               f"in {res.seconds:.1f} s = {res.rate:.1f} instances/s; {len(res.skipped)} skipped; "
-               f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}")
+    summary = {"samples": res.samples, "shards_rendered": res.shards_rendered, "shards_kept": res.shards_kept,
+               "skipped": len(res.skipped), "seconds": round(res.seconds, 3),
+               "instances_per_s": round(res.rate, 2), "manifest": res.manifest_path, "out": str(out)}
+    emit_summary(summary, f"{res.samples} samples in {len(res.shards_rendered)} new shards "
+                          f"({len(res.shards_kept)} kept) in {res.seconds:.1f} s = {res.rate:.1f} instances/s; "
+                          f"{len(res.skipped)} skipped; "
+                          f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}", as_json)
 
 
 @render.command("finalize", cls=Command)
@@ -183,8 +168,9 @@ def inspect(path, as_json):
 
 @click.command("preview", cls=Command)
 @click.argument("path", type=click.Path(exists=True))
-@click.option("--out", type=click.Path(dir_okay=False), required=True)
-@click.option("--n", type=click.IntRange(1), default=16, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="PNG file to write.")
+@click.option("--n", type=click.IntRange(1), default=16, show_default=True,
+              help="Samples (rows) to show: the first n, in shard-name then tar order; only these are read.")
 def preview(path, out, n):
     """Contact sheet, one row per sample: RGB | NOCS | IVFC | Ball | masks."""
     from .preview import contact_sheet
@@ -197,30 +183,40 @@ def preview(path, out, n):
 
 
 @click.command("export", cls=Command)
-@click.option("--format", "fmt", type=click.Choice(["givepose"]), default="givepose", show_default=True)
+@click.option("--format", "fmt", type=click.Choice(["givepose"]), default="givepose", show_default=True,
+              help="givepose: IVFC/<sub_path>_coor_<idx>.png beside GIVEPose's data lists.")
 @_with(_dataset_opts)
-@click.option("--out", type=click.Path(file_okay=False), required=True)
+@click.option("--out", type=click.Path(file_okay=False), required=True,
+              help="Output folder (outside the dataset root).")
 @comma_list_option("--maps", choices=cv.COORD_MAPS, what="map", default="ivfc", show_default=True,
                    help="comma list of maps")
-@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
-              help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
-@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
-def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, labels_in_mug_frame, out, maps, backend,
-           ball_radius):
+@click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True, help=_BACKEND_HELP)
+@click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True,
+              help="Radius of the Ball map's sphere, NOCS units.")
+@output_options
+def export(fmt, dataset, root, split, priors, cache_dir, derive, mug_meta, labels_in_mug_frame, out, maps, backend,
+           ball_radius, quiet, as_json):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
     from .export import export_givepose
     from .maps import MapParams
+    from .preflight import check_priors_dir, require_instances
+    from .split import read_split
     from ..prior.store import load_consensus
     from .worker import Worker
 
-    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out,
-                                        labels_in_mug_frame=labels_in_mug_frame)
+    check_priors_dir(priors)
+    progress = progress_enabled(quiet)
+    frames, reader_skips = read_split(dataset, root, split, out, cache_dir=cache_dir, derive=derive,
+                                      mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame,
+                                      progress=progress)
+    require_instances(frames, reader_skips, derive)
     try:
         for c in sorted({i.category for f in frames for i in f.instances}):
             load_consensus(Path(priors), c)
         w = Worker(backend, MapParams(map_size=16), Path(priors))
-        written = export_givepose(frames, root, w, out, maps, ball_radius, reader_skipped=reader_skips)
+        written = export_givepose(frames, root, w, out, maps, ball_radius, progress=progress,
+                                  reader_skipped=reader_skips)
         w.close()
     except OSError as e:  # prior.store's PriorStoreError is one
         raise click.ClickException(str(e)) from None
-    click.echo(f"{len(written)} PNGs under {out}")
+    emit_summary({"pngs": len(written), "out": str(out)}, f"{len(written)} PNGs under {out}", as_json)

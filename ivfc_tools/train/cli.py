@@ -9,7 +9,8 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import Command, Group, comma_list_option
+from ..cliutil import (Command, Group, comma_list_option, emit_summary, output_options, progress_enabled,
+                       resolve_workers, workers_option)
 from .metrics import DEFAULT_PROTOCOL, PROTOCOLS
 from .model import ORACLES, VARIANTS
 from .trainer import PRESETS
@@ -19,13 +20,17 @@ _ERRORS = (ValueError, OSError)
 
 def _train_options(f):
     opts = [
-        click.option("--preset", type=click.Choice(sorted(PRESETS)), default="cpu-small", show_default=True),
+        click.option("--preset", type=click.Choice(sorted(PRESETS)), default="cpu-small", show_default=True,
+                     help="paper: ConvNeXt-base, 256 px, 300 epochs (GPU); cpu-small: reduced widths, 900 it."),
         click.option("--epochs", type=click.IntRange(1), default=None, help="Epochs (default: the preset's)."),
         click.option("--iters", type=click.IntRange(1), default=None, help="Total iterations (overrides --epochs)."),
-        click.option("--batch-size", type=click.IntRange(1), default=None),
-        click.option("--lr", type=float, default=None),
-        click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes."),
-        click.option("--seed", type=int, default=0, show_default=True),
+        click.option("--batch-size", type=click.IntRange(1), default=None,
+                     help="Global batch size (default: the preset's)."),
+        click.option("--lr", type=float, default=None, help="Peak learning rate (default: the preset's)."),
+        workers_option("DataLoader worker processes, 0 = decode in this process", minimum=0,
+                       auto="the preset's: 8 for paper, 0 for cpu-small",
+                       output="samples do not depend on it; --resume needs the same count"),
+        click.option("--seed", type=int, default=0, show_default=True, help="Seed of initialization and data."),
         click.option("--mix", default=None,
                      help="Share of each --shards source in an epoch's images, e.g. camera:3,real:1 (GIVEPose's "
                           "CAMERA:Real); default: in proportion to their images."),
@@ -41,7 +46,7 @@ def _train_options(f):
                      help="Mixed precision on CUDA (bf16 autocast where supported, else fp16 with loss scaling); "
                           "no effect on CPU."),
         click.option("--resume", is_flag=True, help="Continue the checkpoint in --out exactly."),
-        click.option("--quiet", is_flag=True, help="No progress bar."),
+        output_options,
     ]
     for o in reversed(opts):
         f = o(f)
@@ -67,7 +72,7 @@ def _train_options(f):
                    "--batch-size is the global batch. Several machines: torchrun ... -m ivfc_tools.train.")
 @click.pass_context
 def train(ctx, shards, out, variant, oracle, preset, epochs, iters, batch_size, lr, workers, seed, mix, sample_per,
-          mug_handle, pretrained, amp, resume, quiet, log_every, ckpt_every, ddp):
+          mug_handle, pretrained, amp, resume, quiet, as_json, log_every, ckpt_every, ddp):
     """Train GIVEPose on ivfc shards (checkpoints, log.jsonl and config.json in --out). SIGTERM / SIGINT save a
     checkpoint first: --resume continues exactly."""
     if ddp and int(os.environ.get("WORLD_SIZE", "1")) == 1:
@@ -76,14 +81,20 @@ def train(ctx, shards, out, variant, oracle, preset, epochs, iters, batch_size, 
     from .trainer import TrainConfig, train as run_train
     try:
         run = run_train(TrainConfig(shards=shards, out=out, preset=preset, variant=variant, oracle=oracle,
-                                    epochs=epochs, iters=iters, batch_size=batch_size, lr=lr, workers=workers,
-                                    seed=seed, pretrained=pretrained, mix=mix, per_image=sample_per == "image",
-                                    mug_handle=mug_handle, amp=amp, log_every=log_every, ckpt_every=ckpt_every),
-                        progress=not quiet, resume=resume)
+                                    epochs=epochs, iters=iters, batch_size=batch_size, lr=lr,
+                                    workers=resolve_workers(workers, None), seed=seed, pretrained=pretrained,
+                                    mix=mix, per_image=sample_per == "image", mug_handle=mug_handle, amp=amp,
+                                    log_every=log_every, ckpt_every=ckpt_every),
+                        progress=progress_enabled(quiet), resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
     if int(os.environ.get("RANK", "0")) == 0:
-        click.echo(f"run: {run} (checkpoint.pt, log.jsonl, config.json)")
+        from .trainer import read_log
+
+        log = read_log(run)
+        emit_summary({"run": str(run), "files": ["checkpoint.pt", "log.jsonl", "config.json"],
+                      "last_log": log[-1] if log else None},
+                     f"run: {run} (checkpoint.pt, log.jsonl, config.json)", as_json)
 
 
 def _command_line(ctx: click.Context, drop=()) -> list[str]:
@@ -111,14 +122,15 @@ def _command_line(ctx: click.Context, drop=()) -> list[str]:
               help="Evaluate the NOCS results pkls in this directory instead.")
 @click.option("--protocol", type=click.Choice(PROTOCOLS), default=DEFAULT_PROTOCOL, show_default=True,
               help="givepose: GIVEPose/LaPose evaluator (all GTs in the pose APs); nocs: SPD/NOCS compute_mAP.")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="Report folder: results/, metrics.json, metrics.md, curves.png.")
 @click.option("--untrained", is_flag=True, help="Evaluate the checkpoint's network at initialization.")
 @click.option("--with-untrained", is_flag=True, help="Also evaluate it at initialization and show both rows.")
-@click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True)
-@click.option("--workers", type=click.IntRange(0), default=0, show_default=True)
-@click.option("--quiet", is_flag=True)
+@click.option("--batch-size", type=click.IntRange(1), default=32, show_default=True, help="Inference batch size.")
+@workers_option("DataLoader worker processes, 0 = decode in this process", minimum=0, auto="0")
+@output_options
 def eval_(checkpoint, shards, dataset, root, split, detections, results_dir, protocol, out, untrained, with_untrained,
-          batch_size, workers, quiet):
+          batch_size, workers, quiet, as_json):
     """Evaluate a checkpoint on 2D detections (--dataset/--root/--split) or on test shards with GT boxes
     (--shards), or any NOCS results pkls (--results). Absolute metrics use the GT metric scale."""
     from .evaluate import evaluate_checkpoint, evaluate_detections, evaluate_dir
@@ -132,27 +144,32 @@ def eval_(checkpoint, shards, dataset, root, split, detections, results_dir, pro
     try:
         if checkpoint is not None and shards:
             m = evaluate_checkpoint(checkpoint, shards, out, untrained=untrained, batch_size=batch_size,
-                                    workers=workers, progress=not quiet, with_untrained=with_untrained,
-                                    protocol=protocol)
+                                    workers=resolve_workers(workers, 0), progress=progress_enabled(quiet),
+                                    with_untrained=with_untrained, protocol=protocol)
         elif checkpoint is not None:
             m = evaluate_detections(checkpoint, dataset, root, split, out, detections, untrained=untrained,
-                                    with_untrained=with_untrained, batch_size=batch_size, progress=not quiet,
-                                    protocol=protocol)
+                                    with_untrained=with_untrained, batch_size=batch_size,
+                                    progress=progress_enabled(quiet), protocol=protocol)
         else:
             m = evaluate_dir(results_dir, out, protocol=protocol)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
     mean = m["scale_agnostic"]["mean"]
-    click.echo(f"{protocol} protocol: " + "  ".join(f"{k} {v:.1f}" for k, v in mean.items() if v is not None))
+    lines = [f"{protocol} protocol: " + "  ".join(f"{k} {v:.1f}" for k, v in mean.items() if v is not None)]
     if "detections" in m:
         sk = m["detections"]["skipped"]
-        click.echo(f"detections: {m['detections']['detections']}, skipped: " + ", ".join(f"{k} {v}" for k, v in sk.items()))
+        lines.append(f"detections: {m['detections']['detections']}, skipped: "
+                     + ", ".join(f"{k} {v}" for k, v in sk.items()))
+    rows = {}
     if "instance_accuracy" in m:
         rows = json.loads((Path(out) / "instances.json").read_text())
         for name, acc in rows.items():
-            click.echo(f"all-instance accuracy ({name}, n={acc['n']}): " + "  ".join(
+            lines.append(f"all-instance accuracy ({name}, n={acc['n']}): " + "  ".join(
                 f"{k} {v:.1f}" for k, v in acc.items() if k != "n"))
-    click.echo(f"report: {out}/metrics.md, metrics.json, curves.png")
+    lines.append(f"report: {out}/metrics.md, metrics.json, curves.png")
+    emit_summary({"out": str(out), "protocol": protocol, "scale_agnostic_mean": mean,
+                  "absolute_mean": m.get("absolute", {}).get("mean"), "detections": m.get("detections"),
+                  "instance_accuracy": rows}, "\n".join(lines), as_json)
 
 
 @click.group("experiment", cls=Group)
@@ -160,21 +177,24 @@ def experiment():
     """Experiments from the paper."""
 
 
-@experiment.command("oracle")
+@experiment.command("oracle", short_help="Pose head alone on GT NOCS vs IVFC vs Ball maps (paper Fig. 4).")
 @click.option("--shards", required=True, help="Training shards.")
 @click.option("--test", required=True, help="Test shards.")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="Folder of the runs (one per map), oracle.md, oracle.png, oracle.json.")
 @comma_list_option("--maps", choices=cv.COORD_MAPS, what="map", default=cv.COORD_MAPS, show_default=True,
                    help="Comma-separated GT maps to compare.")
 @_train_options
 def oracle(shards, test, out, maps, preset, epochs, iters, batch_size, lr, workers, seed, mix, sample_per, mug_handle,
-           pretrained, amp, resume, quiet):
+           pretrained, amp, resume, quiet, as_json):
     """Fig. 4: pose head alone on GT NOCS vs IVFC vs Ball maps, same budget; table and plot in --out."""
     from .experiment import run_oracle
     try:
-        run_oracle(shards, test, out, maps=maps, progress=not quiet, preset=preset, epochs=epochs, iters=iters,
-                   batch_size=batch_size, lr=lr, workers=workers, seed=seed, mix=mix,
-                   per_image=sample_per == "image", mug_handle=mug_handle, amp=amp, resume=resume)
+        metrics = run_oracle(shards, test, out, maps=maps, progress=progress_enabled(quiet), preset=preset,
+                             epochs=epochs, iters=iters, batch_size=batch_size, lr=lr,
+                             workers=resolve_workers(workers, None), seed=seed, mix=mix,
+                             per_image=sample_per == "image", mug_handle=mug_handle, amp=amp, resume=resume)
     except _ERRORS as e:
         raise click.ClickException(str(e)) from None
-    click.echo(f"oracle comparison: {out}/oracle.md, oracle.png, oracle.json")
+    emit_summary({"out": str(out), "scale_agnostic_mean": {k: v["scale_agnostic"]["mean"] for k, v in metrics.items()}},
+                 f"oracle comparison: {out}/oracle.md, oracle.png, oracle.json", as_json)
