@@ -21,7 +21,8 @@ def _walk(cmd, path=()):
 
 
 def _commands():
-    return [(p, c) for p, c in _walk(main) if not isinstance(c, click.Group)]
+    """Everything that runs: commands, and groups that run themselves too (``ivfc render`` beside ``finalize``)."""
+    return [(p, c) for p, c in _walk(main) if not isinstance(c, click.Group) or c.invoke_without_command]
 
 
 def test_walk_finds_every_command():

@@ -52,8 +52,8 @@ def test_sheet_layout_box_and_legend(shards, tmp_path):
     for r_, smp in enumerate(samples):
         y0 = pv._HEAD_H + r_ * (pv.CELL + pv._GAP)
         x1, y1, x2, y2 = pv.box_in_crop(smp.meta, pv.CELL)
-        # pad 2: the box spans half the crop's longer side, centred
-        assert max(x2 - x1, y2 - y1) == pytest.approx(pv.CELL / 2, abs=1e-6)
+        # the box spans 1 / pad of the crop's longer side, centred
+        assert max(x2 - x1, y2 - y1) == pytest.approx(pv.CELL / MapParams().pad, abs=1e-6)
         assert (x1 + x2) / 2 == pytest.approx(pv.CELL / 2, abs=1e-6)
         left = im[y0 + int((y1 + y2) / 2), pv._LABEL_W + int(round(x1))]
         assert tuple(left) == pv.BOX_COLOUR
