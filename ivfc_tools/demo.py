@@ -22,10 +22,12 @@ from .data import SPD_MEAN_POINTS
 from .extras import ensure
 
 DEMO_MAP_SIZE = 64
-"""The demo renders 64x64 maps and 128x128 RGB crops (the render defaults are 128 / 256): the cpu-small network
-resamples them to 24x24 maps and a 96 px input inside the stored crop, and the smaller crops keep rendering and
-data loading short on 2 CPUs."""
+"""The demo renders 64x64 maps and 128x128 RGB crops at pad 2 (the render defaults, 128 / 576 at pad 2.5, hold the
+paper's 256 px input at its DZI of +-0.25): the cpu-small network resamples them to 24x24 maps and a 96 px input
+with a DZI of +-0.05 (at most 1.68 x the box), and the smaller crops keep rendering and data loading short on
+2 CPUs."""
 DEMO_RGB_SIZE = 128
+DEMO_PAD = 2.0
 
 
 @dataclass
@@ -54,9 +56,12 @@ def plan(out: Path, scale: str, seed: int, iters: int | None) -> list[Step]:
         steps.append(Step(f"render-{dataset}-{split}",
                           ["render", "--dataset", dataset, "--root", str(data), "--split", split, "--priors",
                            str(priors), "--out", str(shards / f"{dataset}-{split}"), "--workers", "2",
-                           "--map-size", str(DEMO_MAP_SIZE), "--rgb-size", str(DEMO_RGB_SIZE)],
+                           "--map-size", str(DEMO_MAP_SIZE), "--rgb-size", str(DEMO_RGB_SIZE),
+                           "--pad", str(DEMO_PAD)],
                           shards / f"{dataset}-{split}", resume_flag="--resume"))
-    train = ["train", "--shards", f"{shards / 'real275-train'},{shards / 'camera25-train'}", "--out", str(run),
+    # GIVEPose's data mix: epochs of images, CAMERA:Real 3:1, one random instance per image per draw
+    train = ["train", "--shards", f"camera={shards / 'camera25-train'},real={shards / 'real275-train'}",
+             "--mix", "camera:3,real:1", "--out", str(run),
              "--preset", "cpu-small", "--seed", str(seed)]
     if iters:
         train += ["--iters", str(iters)]
