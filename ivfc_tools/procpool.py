@@ -21,6 +21,8 @@ class WorkerError(IvfcError, RuntimeError):
 
 def _loop(conn, initializer, initargs, fn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle (it stops us)
+    # terminate() must end us: a forked worker inherits its parent's SIGTERM handler (Ray's driver, a trainer)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         initializer(*initargs)
     except BaseException as e:  # report and exit: the main process raises it
