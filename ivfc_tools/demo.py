@@ -45,8 +45,8 @@ def plan(out: Path, scale: str, seed: int, iters: int | None) -> list[Step]:
     steps = [
         Step("synth", ["synth", "--out", str(data), "--scale", scale, "--seed", str(seed),
                        "--layouts", "real275,camera25"], data),
-        # --allow-topology: the camera and mug consensus meshes of SPD's priors do not reach their expected genus
-        # yet (README, build-prior); the demo accepts them with a warning rather than stopping
+        # --allow-topology: SPD's camera prior has no closing radius whose mesh has genus 0 and stays within the
+        # tolerance (README, build-prior); the demo accepts it with a warning rather than stopping
         Step("build-prior", ["build-prior", "--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS),
                              "--allow-topology", "--out", str(priors)], priors),
     ]

@@ -67,8 +67,7 @@ def test_import_spd_without_torch_or_matplotlib(monkeypatch, tmp_path):
     from ivfc_tools.prior.build import build_priors
 
     _absent(monkeypatch, "torch", "matplotlib", "pymeshlab")
-    manifest = build_priors(tmp_path, method="import-spd", spd_file=SPD_MEAN_POINTS, categories=("can",),
-                            poisson_depth=5, progress=False)
+    manifest = build_priors(tmp_path, method="import-spd", spd_file=SPD_MEAN_POINTS, categories=("can",), progress=False)
     files = manifest["categories"]["can"]["files"]
     assert sorted(files) == ["consensus.obj", "consensus.ply", "prior_points.npy", "report.json"]
     assert sorted(p.name for p in (tmp_path / "can").iterdir()) == sorted(files)

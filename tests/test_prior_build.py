@@ -93,7 +93,7 @@ def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
     for i in range(3):
         make_shape("can", rng).mesh.export(meshes / "can" / f"c{i}.obj")
     out = tmp_path / "P"
-    build_priors(out, method="spd-ae", meshes=meshes, categories=("can",), epochs=40, progress=False, poisson_depth=6,
+    build_priors(out, method="spd-ae", meshes=meshes, categories=("can",), epochs=40, progress=False,
                  ae_n_in=256, ae_lr=1e-3, ae_batch=3, ae_emb=32, ae_width=0.125, allow_topology=True)
     ck = torch.load(out / "spd_ae.pt")
     assert ck["categories"] == ["can"] and ck["losses"][-1] < ck["losses"][0]
@@ -117,8 +117,8 @@ def spd_priors(tmp_path_factory):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="camera (genus 18; genus 0 only at closing radii whose mesh is > 0.01 from the "
-                   "points) and mug (genus 2) do not pass yet")
+@pytest.mark.xfail(strict=True, reason="camera: genus 0 only at closing radii >= 0.04 whose mesh is 0.015 from the "
+                   "points; radii <= 0.025 follow the points (mean 0.007) with genus 15")
 def test_import_spd_all_six_pass_the_check(spd_priors):
     man = store.load_manifest(spd_priors)
     assert {c: man["categories"][c]["failures"] for c in ALL} == {c: [] for c in ALL}

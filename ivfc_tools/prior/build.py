@@ -132,10 +132,10 @@ def _swap_in(tmp: Path, final: Path) -> None:
         shutil.rmtree(old)
 
 
-def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: dict, depth: int, recon: str,
+def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: dict, grid: float, recon: str,
                    seed: int) -> dict:
     """Consensus + all files of one category; returns its report dict."""
-    mesh, cinfo = consensus.build_consensus(prior, depth=depth, recon=recon, category=category)
+    mesh, cinfo = consensus.build_consensus(prior, grid=grid, recon=recon, category=category)
     tmp = out / f".{category}.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -156,7 +156,7 @@ def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: di
 
 
 def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
-                 spd_file=None, n_points: int = 1024, poisson_depth: int = 8, recon: str = "open3d",
+                 spd_file=None, n_points: int = 1024, grid: float = 0.004, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
                  ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
                  ae_width: float = 1.0, allow_topology: bool = False, category_map=None) -> dict:
@@ -252,7 +252,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         cc = clouds.get(c)
         info = {"method": method, "mug_frame": mug_frame if c == "mug" else None,
                 "instances_used": cc.used if cc else [], "instances_skipped": cc.skipped if cc else []}
-        rep = write_category(out, c, priors[c], cc.points if cc else None, info, poisson_depth, recon, seed)
+        rep = write_category(out, c, priors[c], cc.points if cc else None, info, grid, recon, seed)
         reports[c] = rep
     missing = [c for c in categories if c not in priors]
     for c in missing:  # a category with no usable mesh: report what was skipped, keep any older outputs
@@ -262,7 +262,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
     manifest = {
         "method": method,
         "params": {"layout": layout, "categories": list(categories), "points": n_points,
-                   "poisson_depth": poisson_depth, "recon": recon, "epochs": epochs, "seed": seed,
+                   "grid": grid, "recon": recon, "epochs": epochs, "seed": seed,
                    "mug_frame": mug_frame, **({"ae_n_in": ae_n_in, "ae_lr": ae_lr, "ae_batch": ae_batch,
                                                "ae_emb": ae_emb, "ae_width": ae_width}
                                               if method == "spd-ae" else {})},

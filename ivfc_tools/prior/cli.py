@@ -25,9 +25,11 @@ from ..extras import available, install_hint
               help="SPD mean_points_emb.npy (6x1024x3, order bottle,bowl,camera,can,laptop,mug).")
 @click.option("--points", "n_points", type=click.IntRange(16, 100000), default=1024, show_default=True,
               help="Points per prior.")
-@click.option("--poisson-depth", type=click.IntRange(4, 12), default=8, show_default=True)
+@click.option("--grid", type=click.FloatRange(0.002, 0.02), default=0.004, show_default=True,
+              help="Voxel spacing of the consensus solid (NOCS units); memory and time grow as 1/grid^3.")
 @click.option("--recon", type=click.Choice(["open3d", "pymeshlab"]), default="open3d", show_default=True,
-              help="Poisson implementation (both screened Poisson, single-threaded, deterministic).")
+              help="Mesh decimation of the voxel surface: open3d quadric edge collapse or pymeshlab's "
+                   "topology-preserving one (both deterministic).")
 @click.option("--epochs", type=click.IntRange(1, None), default=None,
               help="spd-ae training epochs (default 100) / chamfer-mean optimization steps (default 300).")
 @click.option("--ae-lr", type=click.FloatRange(0, None, min_open=True), default=1e-4, show_default=True,
@@ -46,9 +48,9 @@ from ..extras import available, install_hint
               help="Accept consensus meshes that miss their expected topology or the fidelity tolerance (a warning "
                    "instead of exit 1).")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
-def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_depth, recon, epochs, ae_lr,
+def build_prior(meshes, layout, categories, method, spd_file, n_points, grid, recon, epochs, ae_lr,
                 ae_width, seed, mug_frame, category_map, allow_topology, out):
-    """Per-category shape priors and watertight Poisson consensus meshes (NOCS frame) under OUT.
+    """Per-category shape priors and watertight consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
     OUT/manifest.json (preview.png needs matplotlib). Unusable meshes are skipped and listed in report.json. Each
@@ -59,7 +61,7 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, poisson_
 
     try:
         manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=categories,
-                                spd_file=spd_file, n_points=n_points, poisson_depth=poisson_depth, recon=recon,
+                                spd_file=spd_file, n_points=n_points, grid=grid, recon=recon,
                                 epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width,
                                 allow_topology=allow_topology, category_map=category_map)
         failure = None

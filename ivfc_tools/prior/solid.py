@@ -1,4 +1,4 @@
-"""A closed solid from a sparse prior point set: morphological closing on a voxel grid, oriented surface samples.
+"""A closed solid from a sparse prior point set: morphological closing on a voxel grid.
 
 points : (n, 3) float, NOCS frame; all lengths in NOCS units. With d(x) the distance to the nearest point,
 the solid is the closing of the points by a ball of radius ``r`` followed by an extra erosion that leaves a
@@ -12,8 +12,7 @@ slab ~2*delta thick, a closed surface becomes a solid whose boundary is ~delta o
 cavities a ball of radius r cannot reach (a bottle's inside) are filled. The field
 ``f = (r - delta) - dist(x, C)`` (< 0 inside, ~1-Lipschitz) is sampled on a grid of spacing ``h``: d exactly
 in a band around the points, dist(x, C) by an exact Euclidean distance transform to the nearest voxel of C
-with a first-order sub-voxel correction. Surface samples are band voxels projected onto f = 0 along the
-field gradient, which is also their (outward) normal. Everything is deterministic.
+with a first-order sub-voxel correction. Everything is deterministic.
 """
 from __future__ import annotations
 
@@ -133,29 +132,3 @@ def closing_field(points: np.ndarray, r: float = 0.03, delta: float = 0.0045, h:
     dist_c = np.maximum(dist - (dv - r), 0.0)
     f = np.where(ext, (r - delta) + (d - r), (r - delta) - dist_c)
     return SolidField(f, lo, h, r, delta)
-
-
-def surface_samples(field: SolidField, max_points: int = 40000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Oriented points on f = 0: (points (m, 3), outward unit normals (m, 3)), m <= max_points.
-
-    Band voxels (|f| < h) are moved onto the zero level along the gradient (one Newton step, then checked);
-    samples where the gradient is ill-defined (|grad f| far from 1, e.g. on a slab's mid-plane) are dropped.
-    """
-    f, h = field.f, field.h
-    grads = np.gradient(f, h)
-    vox = np.argwhere(np.abs(f) < h)
-    x = field.lo + vox * h
-    g = np.stack([gr[tuple(vox.T)] for gr in grads], 1)
-    gn2 = (g ** 2).sum(1)
-    ok = (gn2 > 0.5 ** 2) & (gn2 < 1.5 ** 2)
-    x, g, gn2 = x[ok], g[ok], gn2[ok]
-    q = x - (f[tuple(vox[ok].T)] / gn2)[:, None] * g
-    fq = field.sample(q)
-    gq = np.stack([field.sample(q, gr) for gr in grads], 1)
-    gqn = np.linalg.norm(gq, axis=1)
-    ok = (np.abs(fq) < 0.25 * h) & (gqn > 0.7) & (gqn < 1.3) & (np.einsum("ij,ij->i", gq, g) > 0)
-    q, n = q[ok], gq[ok] / gqn[ok, None]
-    if len(q) > max_points:
-        keep = np.sort(np.random.default_rng(seed).choice(len(q), max_points, replace=False))
-        q, n = q[keep], n[keep]
-    return q, n
