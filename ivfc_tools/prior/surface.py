@@ -47,12 +47,6 @@ def clean_solid(b: np.ndarray, closing: int = 1, point_voxels: np.ndarray | None
     return np.pad(p[k + 1:-k - 1, k + 1:-k - 1, k + 1:-k - 1], 1), dropped
 
 
-def _sl(a: int, lo: bool) -> tuple:
-    s = [slice(None)] * 3
-    s[a] = slice(None, -1) if lo else slice(1, None)
-    return tuple(s)
-
-
 def make_well_composed(b: np.ndarray, f: np.ndarray, max_rounds: int = 100) -> np.ndarray:
     """Add voxels to ``b`` until no critical configuration is left (see the module docstring).
 
