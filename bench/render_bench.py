@@ -8,7 +8,7 @@ each --workers value, on ivfc synth data at the render defaults (map 128, rgb 57
 Its split is replicated (a tree of symlinks to its scene folders, under new names) until it holds
 --instances instances, and rendered the way ``ivfc render`` does it: the dataset reader's pass over the split
 (``Dataset.frames(workers=N)``), then ``run_render``. --priors: an ``ivfc build-prior`` output; if omitted,
-consensus meshes are built from the SPD priors in ivfc_tools/data (Poisson depth 8, like build-prior).
+consensus meshes are built from the SPD priors in ivfc_tools/data (as build-prior makes them).
 
 First line: the reader pass's CPU per frame in one process (labels and mask; depth only for frames without
 an SPD ``_label.pkl`` unless --verify; the colour only sized).
