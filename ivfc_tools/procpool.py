@@ -4,12 +4,19 @@
 queues); a plain duplex pipe per worker costs ~0.1 ms, which matters when the main process shares the
 machine's two cores with the workers. Tasks go out in order, at most ``depth`` outstanding per worker (the
 next to whichever worker answers first); results come back in task order.
+
+No worker outlives the main process: each closes the parent ends of the pipes it inherited (a forked worker
+holding its own pipe's other end never sees end-of-file) and, on Linux, asks the kernel to SIGKILL it when the
+process that started it dies (``prctl(PR_SET_PDEATHSIG)``), so a kill -9 of the main process leaves nothing
+behind (a forked worker would otherwise also keep the fork server alive through the descriptors it inherited).
 """
 from __future__ import annotations
 
 import multiprocessing as mp
 import multiprocessing.connection as mpc
+import os
 import signal
+import sys
 import traceback
 
 from .errors import IvfcError
@@ -19,7 +26,33 @@ class WorkerError(IvfcError, RuntimeError):
     """A worker raised (message: its exception, one line) or died."""
 
 
-def _loop(conn, initializer, initargs, fn) -> None:
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def die_with_parent(parent_pid: int | None = None) -> None:
+    """Linux: have the kernel SIGKILL this process when its parent dies; if the parent is already gone (it died
+    before the request: ``getppid()`` is no longer ``parent_pid``), exit now. Elsewhere a no-op.
+
+    The death signal fires when the *thread* that forked this process ends: workers are started from the main
+    thread."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # no prctl in this libc: the pipe's end-of-file still stops the loop
+        return
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(0)
+
+
+def _loop(conn, initializer, initargs, fn, parent_pid=None, inherited=()) -> None:
+    """A worker: ``parent_pid`` the process that started it (None: a fork server did), ``inherited`` the parent
+    ends of pipes a forked worker inherited (closed here)."""
+    die_with_parent(parent_pid)
+    for c in inherited:
+        c.close()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle (it stops us)
     try:
         initializer(*initargs)
@@ -49,9 +82,11 @@ class OrderedWorkers:
         ctx = mp.get_context(method)
         self.depth = depth
         self.conns, self.procs = [], []
+        parent = None if method == "forkserver" else os.getpid()
         for _ in range(n):
             here, there = ctx.Pipe(duplex=True)
-            p = ctx.Process(target=_loop, args=(there, initializer, initargs, fn), daemon=True)
+            inherited = (*self.conns, here) if method == "fork" else ()
+            p = ctx.Process(target=_loop, args=(there, initializer, initargs, fn, parent, inherited), daemon=True)
             p.start()
             there.close()
             self.conns.append(here)

@@ -1,0 +1,80 @@
+"""Kills: a kill -9 of ``ivfc render --workers 2`` while its loader processes read the split leaves no process
+behind (the loaders, the render workers' fork server and its helpers all end within seconds)."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from helpers import datasets_fixtures as F
+from helpers.render_fixtures import write_priors
+from ivfc_tools import conventions as cv
+
+REPO = Path(__file__).resolve().parents[1]
+
+# ivfc with a frame loader that takes 3 s a frame, one frame per task: the reading phase lasts long enough to be
+# killed in (the loaders are forked processes of the main one).
+SLOW_IVFC = """
+import sys, time
+from ivfc_tools.datasets import base
+base._FRAME_CHUNK = 1
+load = base.Dataset._load_checked
+def slow(self, name, verify):
+    time.sleep(3)
+    return load(self, name, verify)
+base.Dataset._load_checked = slow
+from ivfc_tools.cli import main
+main(sys.argv[1:])
+"""
+
+
+def _group(pgid: int) -> list[int]:
+    """Live (not zombie) processes of process group ``pgid``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def _wait(cond, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.1)
+    return cond()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_kill_during_reading_leaves_no_process(tmp_path):
+    root, _ = F.build()
+    priors = write_priors(tmp_path / "PRIORS", cv.CATEGORIES)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    args = ["render", "--dataset", "real275", "--root", root, "--split", "train", "--priors", priors,
+            "--out", tmp_path / "out", "--workers", "2", "--map-size", "16", "--rgb-size", "32"]
+    log = open(tmp_path / "log", "wb")
+    p = subprocess.Popen([sys.executable, "-c", SLOW_IVFC, *map(str, args)], env=env, stdout=log, stderr=log,
+                         start_new_session=True)  # its own process group: everything it starts is in it
+    try:
+        # main + resource tracker + fork server + 2 loaders
+        assert _wait(lambda: len(_group(p.pid)) >= 5, 60), (_group(p.pid), (tmp_path / "log").read_text())
+        time.sleep(0.5)
+        p.kill()
+        p.wait()
+        assert _wait(lambda: not _group(p.pid), 5), _group(p.pid)
+    finally:
+        for pid in _group(p.pid):  # never leave them running if the assertion failed
+            os.kill(pid, signal.SIGKILL)
+        log.close()
+    assert not list((tmp_path / "out").glob("*.tar"))
