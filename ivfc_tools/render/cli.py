@@ -8,6 +8,7 @@ import click
 
 from .. import conventions as cv
 from .backends import BACKENDS
+from .skips import DEFAULT_MAX_SKIP_FRACTION
 
 
 def _open_frames(dataset, root, split, cache_dir, mug_meta, out, workers: int = 1):
@@ -22,6 +23,21 @@ def _open_frames(dataset, root, split, cache_dir, mug_meta, out, workers: int = 
     except DatasetError as e:
         raise click.ClickException(str(e)) from None
     return frames, list(ds.skipped)
+
+
+_max_skip_opt = click.option(
+    "--max-skip-fraction", type=click.FloatRange(0, 1), default=DEFAULT_MAX_SKIP_FRACTION, show_default=True,
+    help="fail (exit 1, after writing the record) if more of the input than this is broken")
+
+
+def _report_skips(record: dict, path) -> None:
+    """Skips by class on stderr (render.skips); ClickException if the record says the run failed."""
+    from .skips import summary_lines
+
+    for line in summary_lines(record["skipped"], record["reader_skipped"]):
+        click.echo(line, err=True)
+    if record.get("failed"):
+        raise click.ClickException(f"{path}: {record['failed']}")
 
 
 _dataset_opts = [
@@ -59,8 +75,9 @@ def _with(opts):
 @click.option("--num-shards", type=click.IntRange(1), default=1, show_default=True, help="partitions (array jobs)")
 @click.option("--shard-index", type=click.IntRange(0), default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="re-render only missing/incomplete shards")
+@_max_skip_opt
 def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, workers, map_size, rgb_size, pad,
-           ball_radius, half, shard_size, num_shards, shard_index, resume):
+           ball_radius, half, shard_size, num_shards, shard_index, resume, max_skip_fraction):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards."""
     from .maps import MapParams
     from .config import RenderConfig, RenderError
@@ -75,18 +92,16 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
     cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
                        backend=backend, workers=workers,
                        params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
-                       num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips)
+                       num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips,
+                       max_skip_fraction=max_skip_fraction)
     try:
         res = run_render(frames, cfg)
     except RenderError as e:
         raise click.ClickException(str(e)) from None
-    for sk in res.skipped:
-        click.echo(f"skipped {sk['key']}: {sk['reason']}", err=True)
-    if res.shards_rendered and res.samples == 0:
-        raise click.ClickException(f"no instance could be rendered (first reason: {res.skipped[0]['reason']})")
     click.echo(f"{res.samples} samples in {len(res.shards_rendered)} new shards ({len(res.shards_kept)} kept) "
                f"in {res.seconds:.1f} s = {res.rate:.1f} instances/s; {len(res.skipped)} skipped; "
                f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}")
+    _report_skips(res.manifest, res.manifest_path)
 
 
 @click.command("inspect")

@@ -7,6 +7,7 @@ from pathlib import Path
 from ..errors import IvfcError
 from .backends import BACKENDS
 from .maps import MapParams
+from .skips import DEFAULT_MAX_SKIP_FRACTION
 
 
 class RenderError(IvfcError, RuntimeError):
@@ -32,6 +33,8 @@ class RenderConfig:
     progress: bool = True
     reader_skipped: list = field(default_factory=list)
     """(path, reason[, kind]) dropped by the dataset reader before rendering; reported in the manifest."""
+    max_skip_fraction: float = DEFAULT_MAX_SKIP_FRACTION
+    """the run fails (after its manifest) if more of its input is broken (render.skips)"""
 
     def check(self) -> None:
         """RenderError for an unknown backend or out-of-range sizes / partition."""

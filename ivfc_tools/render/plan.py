@@ -66,21 +66,35 @@ def save_json(path: Path, obj) -> None:
 def check_params(out: Path, cfg: RenderConfig, inv: dict) -> None:
     """Record the run-invariant parameters ``inv`` in OUT, or check them against those recorded there: RenderError
     if they differ, or if OUT already has shards and this is neither --resume nor a partition run."""
-    (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
+    try:
+        (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RenderError(f"{out / STATE_DIR}: cannot create ({e.strerror or e})") from None
     pfile = out / STATE_DIR / "params.json"
-    if not pfile.is_file():
+    # a whole render holds OUT alone (outlock): a params.json without any output is a dead run's, replaced
+    if not pfile.is_file() or (cfg.num_shards == 1 and not _holds_output(out)):
         save_json(pfile, inv)
         return
     try:
         old = json.loads(pfile.read_text())
     except (ValueError, UnicodeDecodeError) as e:
         raise RenderError(f"{pfile}: unreadable render state ({e}); use another --out") from None
+    if not isinstance(old, dict):
+        raise RenderError(f"{pfile}: unreadable render state (a JSON {type(old).__name__}, not an object); "
+                          "use another --out")
     if old != inv:
         diff = sorted(k for k in set(old) | set(inv) if old.get(k) != inv.get(k))
         raise RenderError(f"{out}: holds a render with other parameters ({', '.join(diff)}); use another --out")
     existing = sorted(p.name for p in out.glob(f"{cfg.dataset}-{cfg.split}-*.tar"))
     if existing and not cfg.resume and cfg.num_shards == 1:
         raise RenderError(f"{out}: already has {len(existing)} shards; pass --resume to finish it or use another --out")
+
+
+def _holds_output(out: Path) -> bool:
+    """Whether OUT has any shard, shard state or manifest (else its params.json is stale: from a run that failed
+    or was killed before its first shard)."""
+    return (any(out.glob("*.tar")) or any(p.name != "params.json" for p in (out / STATE_DIR).glob("*.json"))
+            or any(out.glob("manifest*.json")))
 
 
 def finished(out: Path, name: str) -> dict | None:

@@ -19,11 +19,13 @@ import numpy as np
 
 from .. import conventions as cv
 from ..fsutil import package_versions
+from ..outlock import LockError, hold
 from ..prior.store import PriorStoreError, load_consensus, priors_hash
 from ..procpool import WorkerError
 from ..shards.splitting import SplittingWriter
 from ..shards import ShardError
 from .config import RenderConfig, RenderError
+from .skips import verdict
 from .plan import (ShardPlan, check_params, finished, new_state, plan_items, plan_shards, save_json, save_state,
                    shard_items, shard_name, tasks_for)
 from .timing import NO_CLOCK
@@ -42,6 +44,8 @@ class RenderResult:
     skipped: list[dict]
     seconds: float
     """wall seconds from the start of rendering (after planning and loading the priors) to the last shard's close"""
+    manifest: dict | None = None
+    """what was written to ``manifest_path``; its ``failed`` says why the run fails (skips.verdict), else None"""
 
     @property
     def rate(self) -> float:
@@ -51,9 +55,18 @@ class RenderResult:
 def run_render(frames, cfg: RenderConfig, clock=NO_CLOCK) -> RenderResult:
     """Render a split (see module doc). RenderError for anything that stops the run (nothing complete lost).
 
-    clock: a timing.StageClock to book the stages on (bench/render_bench.py); by default nothing is timed."""
+    clock: a timing.StageClock to book the stages on (bench/render_bench.py); by default nothing is timed.
+    OUT is locked for the run (outlock: a partition shares it with the other partitions)."""
     clock.begin()
     cfg.check()
+    try:
+        with hold(cfg.out, shared=cfg.num_shards > 1):
+            return _run_render(frames, cfg, clock)
+    except LockError as e:
+        raise RenderError(str(e)) from None
+
+
+def _run_render(frames, cfg: RenderConfig, clock) -> RenderResult:
     prestart(cfg.backend, cfg.workers)
     items = plan_items(frames)
     consensus, phash = _load_priors(cfg.priors, sorted({inst.category for _, inst in items}))
@@ -68,9 +81,9 @@ def run_render(frames, cfg: RenderConfig, clock=NO_CLOCK) -> RenderResult:
         raise RenderError(str(e)) from None
     seconds = time.perf_counter() - t_start
     known = {**plan.kept, **{s["shard"]: s for s in rendered}}
-    manifest_path = _write_manifest(out, cfg, inv, plan, known)
+    manifest_path, manifest = _write_manifest(out, cfg, inv, plan, known)
     return RenderResult(manifest_path, [s["name"] for s in rendered], [shard_name(cfg, j) for j in plan.kept],
-                        n_samples, [sk for s in rendered for sk in s["skipped"]], seconds)
+                        n_samples, [sk for s in rendered for sk in s["skipped"]], seconds, manifest)
 
 
 def _load_priors(priors: Path, categories: list[str]) -> tuple[dict, str]:
@@ -152,7 +165,8 @@ def _versions() -> dict:
     return {**package_versions(VERSIONED), "deflate": implementation()}  # the shard bytes depend on deflate
 
 
-def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, plan: ShardPlan, known: dict[int, dict]) -> Path:
+def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, plan: ShardPlan,
+                    known: dict[int, dict]) -> tuple[Path, dict]:
     """known: the states of the shards this run verified or wrote (others, e.g. of other partitions, are
     read and their sha256 checked here)."""
     states = [known[j] if j in known else finished(out, shard_name(cfg, j)) for j in range(plan.n_shards)]
@@ -160,6 +174,11 @@ def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, plan: ShardPlan, kn
     sel = [states[j] for j in (range(plan.n_shards) if complete else plan.mine) if states[j] is not None]
     shards = [{k: s[k] for k in ("name", "samples", "sha256", "items")} for s in sel]
     skipped = [sk for s in sel for sk in s["skipped"]]
+    reader_skipped = [{"path": str(sk[0]), "reason": str(sk[1]), "kind": getattr(sk, "kind", "error")}
+                      for sk in cfg.reader_skipped]
+    planned = sum(s["items"][1] - s["items"][0] for s in sel)
+    failed = (verdict(planned, sum(s["samples"] for s in sel), skipped, reader_skipped, cfg.max_skip_fraction)
+              if sel or complete else None)  # (a partition without shards renders nothing, rightly)
     manifest = {
         "format": "ivfc-render/1",
         "dataset": cfg.dataset, "split": cfg.split, "root": str(cfg.root),
@@ -173,8 +192,9 @@ def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, plan: ShardPlan, kn
         "totals": {"instances": inv["items"], "shards": plan.n_shards, "samples": sum(s["samples"] for s in shards),
                    "skipped": len(skipped)},
         "skipped": skipped,
-        "reader_skipped": [{"path": str(sk[0]), "reason": str(sk[1]), "kind": getattr(sk, "kind", "error")}
-                           for sk in cfg.reader_skipped],
+        "reader_skipped": reader_skipped,
+        "max_skip_fraction": cfg.max_skip_fraction,
+        "failed": failed,
         "complete": complete,
     }
     if complete:
@@ -183,4 +203,4 @@ def _write_manifest(out: Path, cfg: RenderConfig, inv: dict, plan: ShardPlan, kn
         manifest["partition"] = {"num_shards": cfg.num_shards, "shard_index": cfg.shard_index}
         path = out / f"manifest.part-{cfg.shard_index}-of-{cfg.num_shards}.json"
     save_json(path, manifest)
-    return path
+    return path, manifest

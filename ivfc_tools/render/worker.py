@@ -85,7 +85,8 @@ class Worker:
 
     def process(self, frame: Frame, items: list[tuple[int, Instance]], clock=NO_CLOCK) -> list[tuple]:
         """Render the given (item id, instance) of one frame -> [(item, key, members | None, reason | None)]
-        (members: member suffix -> bytes; reason: why the item is skipped). Stages are booked on ``clock``."""
+        (members: member suffix -> bytes; reason: why the item is skipped, '<class>: <detail>' as
+        render.skips reads it). Stages are booked on ``clock``."""
         clock.start("read")
         try:
             color, ids = read_frame_images(frame)
@@ -99,13 +100,13 @@ class Worker:
             clock.start("mesh")
             (mkey, reason), (ckey, creason) = self.model_key(inst), self.consensus_key(inst.category)
             clock.stop()
-            reason = reason or creason
+            reason = f"model: {reason}" if reason else f"consensus: {creason}" if creason else None
             if reason is None:
                 clock.start("render")
                 try:
                     sample = render_instance(self.backend, frame, inst, color, ids, self.params, mkey, ckey)
                 except ValueError as e:  # e.g. an empty bbox
-                    reason = f"{frame.frame} #{inst.index}: {e}"
+                    reason = f"render: {frame.frame} #{inst.index}: {e}"
                 finally:
                     clock.stop()
             if reason is not None:
