@@ -31,8 +31,9 @@ class SplitReport:
 
 
 def check_split(name: str, root, split: str, progress: bool = False, **opts) -> SplitReport:
-    """Iterate one split fully (loading every image, label and model file reference) and count."""
+    """Iterate one split fully (loading every image and label, and every model the labels reference) and count."""
     rep = SplitReport(name, split)
+    models: dict = {}
     try:
         ds = open_dataset(name, root, split, **opts)
         rep.listed = len(ds)
@@ -41,10 +42,25 @@ def check_split(name: str, root, split: str, progress: bool = False, **opts) -> 
             rep.sources[fr.label_source] += 1
             for inst in fr.instances:
                 rep.instances[inst.category] += 1
-        rep.skipped = list(ds.skipped)
+                if inst.model_path is not None and inst.model_kind != "none":
+                    models.setdefault((str(inst.model_path), inst.model_kind), inst.model_path)
+        rep.skipped = list(ds.skipped) + _check_models(models)
     except DatasetError as e:
         rep.skipped.append(Skip(e.path, e.problem, "error"))
     return rep
+
+
+def _check_models(models: dict) -> list[Skip]:
+    """Load every referenced model as ``ivfc render`` does (meshio.load_nocs_mesh); an error Skip per unusable one."""
+    from ..meshio import load_nocs_mesh
+
+    out = []
+    for (_, kind), path in sorted(models.items()):
+        try:
+            load_nocs_mesh(path, kind)
+        except (OSError, ValueError) as e:  # meshio.MeshError is a ValueError
+            out.append(Skip(getattr(e, "path", path), f"unusable model: {getattr(e, 'reason', e)}", "error"))
+    return out
 
 
 def check_dataset(name: str, root, splits=None, progress: bool = False, **opts) -> list[SplitReport]:

@@ -143,7 +143,9 @@ def preview(path, out, n):
 @click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True,
               help="raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)")
 @click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True)
-def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, backend, ball_radius):
+@_max_skip_opt
+def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, backend, ball_radius,
+           max_skip_fraction):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
     from .export import MAP_DIRS, export_givepose
     from .maps import MapParams
@@ -155,7 +157,7 @@ def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, ba
     if bad or not wanted:
         raise click.BadParameter(f"unknown map(s) {', '.join(bad) or '(none)'}; use ivfc,nocs,ball",
                                  param_hint="--maps")
-    frames, _ = _open_frames(dataset, root, split, cache_dir, mug_meta, out)
+    frames, reader_skips = _open_frames(dataset, root, split, cache_dir, mug_meta, out)
     try:
         for c in sorted({i.category for f in frames for i in f.instances}):
             load_consensus(Path(priors), c)
@@ -164,6 +166,26 @@ def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, ba
         w.close()
     except OSError as e:  # prior.store's PriorStoreError is one
         raise click.ClickException(str(e)) from None
-    for key, reason in skipped:
-        click.echo(f"skipped {key}: {reason}", err=True)
     click.echo(f"{len(written)} PNGs under {out}; {len(skipped)} skipped")
+    _report_skips(*_export_record(Path(out), frames, wanted, written, skipped, reader_skips, max_skip_fraction))
+
+
+def _export_record(out: Path, frames, maps, written, skipped, reader_skips, max_fraction) -> tuple[dict, Path]:
+    """Write ``OUT/export.json`` (what was written, every skip, whether the run failed: render.skips) -> (record,
+    path)."""
+    from ..fsutil import write_json
+    from .skips import verdict
+
+    skipped = [{"key": k, "reason": r} for k, r in skipped]
+    reader = [{"path": sk.path, "reason": sk.reason, "kind": sk.kind} for sk in reader_skips]
+    planned = len(maps) * sum(len(f.instances) for f in frames)
+    record = {"format": "ivfc-export/1", "maps": list(maps), "pngs": len(written), "planned": planned,
+              "skipped": skipped, "reader_skipped": reader, "max_skip_fraction": max_fraction,
+              "failed": verdict(planned, len(written), skipped, reader, max_fraction)}
+    path = out / "export.json"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(path, record)
+    except OSError as e:
+        raise click.ClickException(f"{path}: cannot write ({e.strerror or e})") from None
+    return record, path
