@@ -124,5 +124,5 @@ def test_bad_shards_are_one_line_errors(samples, shard, tmp_path):
     with pytest.raises(ShardError, match=r"^w: missing member\(s\) rgb.png$"):
         decode_members(members, "w")
     members = dict(encode_sample(samples[0], half=False), **{cv.MEMBER_MAPS: b"garbage"})
-    with pytest.raises(ShardError, match="^w: cannot decode"):
+    with pytest.raises(ShardError, match=r"^w: maps\.exr: not an OpenEXR file"):
         decode_members(members, "w")

@@ -108,7 +108,8 @@ def render(dataset, root, split, priors, cache_dir, mug_meta, out, backend, work
 @click.argument("path", type=click.Path(exists=True))
 @click.option("--json", "as_json", is_flag=True, help="machine-readable output")
 def inspect(path, as_json):
-    """Show header, channels, dtypes, value ranges, coverage and metadata of an EXR, a shard or a render folder."""
+    """Show header, channels, dtypes, value ranges, coverage and metadata of an EXR, a shard or a render folder;
+    exit 1 if anything is wrong (listed: broken or extra members, shards that differ from the manifest)."""
     from .inspect import format_report, inspect_path
 
     try:
@@ -116,6 +117,8 @@ def inspect(path, as_json):
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     click.echo(json.dumps(rep, indent=1, default=str) if as_json else format_report(rep))
+    if rep["problems"]:  # (all listed above)
+        raise click.ClickException(f"{rep['problems'][0]} ({len(rep['problems'])} problem(s) in {path})")
 
 
 @click.command("preview")

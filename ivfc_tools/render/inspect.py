@@ -1,6 +1,10 @@
 """``ivfc inspect``: what is in a sample EXR, a tar shard or a render output folder.
 
-``inspect_path(path) -> dict`` (JSON-able) and ``format_report(dict) -> str`` for people.
+``inspect_path(path) -> dict`` (JSON-able) and ``format_report(dict) -> str`` for people. Every sample of a
+shard is decoded whole (JSON, maps EXR, rgb.png); what is wrong is listed in the report's ``problems`` (one line
+each, naming the shard and sample): members other than a sample's three, incomplete or undecodable samples,
+missing channels, shards that differ from the manifest or are missing. ``ivfc inspect`` exits 1 when there are
+any. A shard whose tar cannot be read, or that names a member outside itself, is a problem of its own.
 """
 from __future__ import annotations
 
@@ -13,8 +17,11 @@ from .. import conventions as cv
 from ..fsutil import file_sha256
 from ..shards import ShardError
 from ..shards.exr import ExrError, read_exr, read_exr_meta
-from ..shards.reader import count_samples, iter_shard
+from ..shards.reader import MEMBERS, count_samples, decode_members, iter_shard
 from ..shards.sample import SampleMeta
+
+CHANNELS = (*(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]), *cv.MASK_CHANNELS, cv.DEPTH_CHANNEL)
+"""The channels of every sample's maps EXR."""
 
 
 def channel_stats(channels: dict[str, np.ndarray]) -> dict:
@@ -36,43 +43,91 @@ def inspect_exr_bytes(data: bytes, label: str) -> dict:
     channels, meta = read_exr(data, stored_dtype=True, label=label)
     if meta:
         SampleMeta.from_dict(meta, label)  # ShardError naming the EXR if it is not a sample's JSON
-    missing = [c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]] + list(cv.MASK_CHANNELS) + [cv.DEPTH_CHANNEL]
-    missing = [c for c in missing if c not in channels]
+    missing = [c for c in CHANNELS if c not in channels]
     return {"kind": "exr", "path": label, "bytes": len(data),
             "compression": str(header.get("compression")).split(".")[-1].replace(">", ""),
-            "channels": channel_stats(channels), "missing_channels": missing, "meta": meta}
+            "channels": channel_stats(channels), "missing_channels": missing, "meta": meta,
+            "problems": [f"{label}: missing channel(s) {', '.join(missing)}"] if missing else []}
+
+
+def _sample_problem(path: Path, key: str, members: dict) -> str | None:
+    """Why a tar's run of members is not a sample (None if it has exactly a sample's three members)."""
+    missing = [m for m in MEMBERS if m not in members]
+    extra = sorted(m for m in members if m not in MEMBERS)
+    if missing or extra:
+        what = [f"missing {', '.join(missing)}"] * bool(missing) + [f"unexpected {', '.join(extra)}"] * bool(extra)
+        return f"{path}: sample {key}: {'; '.join(what)} member(s)"
+    return None
 
 
 def inspect_shard(path: Path, samples: bool = True) -> dict:
-    per = []
+    """A shard's samples (decoded whole when ``samples``; else counted from the member headers), categories and
+    problems."""
+    per, problems = [], []
     cats: dict[str, int] = {}
-    for key, members in iter_shard(path):
-        rec = {"key": key, "members": sorted(members)}
-        if samples and cv.MEMBER_MAPS in members:
-            e = inspect_exr_bytes(members[cv.MEMBER_MAPS], f"{path}:{key}.{cv.MEMBER_MAPS}")
-            category = SampleMeta.from_dict(e["meta"], e["path"]).category if e["meta"] else None
-            rec.update(category=category, coverage={k: v["coverage"] for k, v in e["channels"].items()
-                                                    if k.startswith("mask.")})
-            cats[category] = cats.get(category, 0) + 1
-        per.append(rec)
-    return {"kind": "shard", "path": str(path), "samples": len(per), "sha256": file_sha256(path),
-            "categories": cats, "sample_list": per}
+    try:
+        for key, members in iter_shard(path, suffixes=None if samples else ()):
+            rec = {"key": key, "members": sorted(members)}
+            bad = _sample_problem(path, key, members) if samples else None
+            if bad is None and samples:
+                try:
+                    smp = decode_members(members, f"{path}: sample {key}")
+                except (ShardError, ExrError) as e:
+                    bad = str(e)
+                else:
+                    lacking = [c for c in CHANNELS if c not in smp.channels]
+                    if lacking:
+                        bad = f"{path}: sample {key}: {cv.MEMBER_MAPS} lacks channel(s) {', '.join(lacking)}"
+                    rec.update(category=smp.meta.category,
+                               coverage={k: v["coverage"] for k, v in channel_stats(smp.channels).items()
+                                         if k.startswith("mask.")})
+                    cats[smp.meta.category] = cats.get(smp.meta.category, 0) + 1
+            if bad is not None:
+                rec["problem"] = bad
+                problems.append(bad)
+            per.append(rec)
+    except ShardError as e:  # unreadable, truncated or hostile tar: what was read so far is kept
+        problems.append(str(e))
+    good = [r for r in per if "problem" not in r]
+    return {"kind": "shard", "path": str(path), "samples": len(good), "sha256": file_sha256(path),
+            "categories": cats, "sample_list": per, "problems": problems}
+
+
+def _read_manifest(man: Path) -> dict | None:
+    """A render folder's manifest.json (None if absent); ValueError naming it if it is not a render manifest."""
+    if not man.is_file():
+        return None
+    try:
+        manifest = json.loads(man.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{man}: not a render manifest (invalid JSON: {e})") from None
+    if (not isinstance(manifest, dict) or not isinstance(manifest.get("shards"), list)
+            or not all(isinstance(s, dict) and {"name", "samples", "sha256"} <= set(s) for s in manifest["shards"])):
+        raise ValueError(f"{man}: not a render manifest (expected an object with a 'shards' list of "
+                         "{name, samples, sha256})")
+    return manifest
 
 
 def inspect_dir(path: Path) -> dict:
-    man = path / "manifest.json"
-    manifest = json.loads(man.read_text()) if man.is_file() else None
-    shards = []
+    """A render folder: its manifest, each shard's samples (counted) and sha256 against the manifest."""
+    manifest = _read_manifest(path / "manifest.json")
+    listed = {s["name"]: s for s in (manifest or {}).get("shards", [])}
+    shards, problems = [], []
     for tar in sorted(path.glob("*.tar")):
-        n = count_samples(tar)
-        sha = file_sha256(tar)
-        listed = {s["name"]: s for s in (manifest or {}).get("shards", [])}.get(tar.name)
-        shards.append({"name": tar.name, "samples": n, "sha256": sha,
-                       "matches_manifest": None if listed is None else (listed["sha256"] == sha
-                                                                        and listed["samples"] == n)})
+        rep = inspect_shard(tar, samples=False)
+        n, sha = rep["samples"], rep["sha256"]
+        problems += rep["problems"]
+        ref = listed.get(tar.name)
+        match = None if ref is None else (ref["sha256"] == sha and ref["samples"] == n)
+        if match is False:
+            problems.append(f"{tar}: differs from {path / 'manifest.json'} ({n} samples, sha256 {sha[:12]}…; "
+                            f"listed {ref['samples']} samples, sha256 {str(ref['sha256'])[:12]}…)")
+        shards.append({"name": tar.name, "samples": n, "sha256": sha, "matches_manifest": match})
+    problems += [f"{path / name}: listed in the manifest but missing" for name in sorted(listed)
+                 if not (path / name).is_file()]
     tmp = sorted(p.name for p in path.glob("*.tmp"))
     return {"kind": "dir", "path": str(path), "manifest": manifest, "shards": shards,
-            "samples": sum(s["samples"] for s in shards), "incomplete_temp_files": tmp}
+            "samples": sum(s["samples"] for s in shards), "incomplete_temp_files": tmp, "problems": problems}
 
 
 def inspect_path(path) -> dict:
@@ -88,6 +143,8 @@ def inspect_path(path) -> dict:
         return inspect_exr_bytes(path.read_bytes(), str(path))
     except (ExrError, ShardError) as e:
         raise ValueError(str(e)) from None
+    except OSError as e:
+        raise ValueError(f"{e.filename or path}: cannot read ({e.strerror or e})") from None
 
 
 def format_report(r: dict) -> str:
@@ -125,4 +182,7 @@ def format_report(r: dict) -> str:
         lines.append(f"  total {r['samples']} samples in {len(r['shards'])} shards")
         if r["incomplete_temp_files"]:
             lines.append(f"  incomplete (temp) files: {', '.join(r['incomplete_temp_files'])}")
+    if r["problems"]:
+        lines.append(f"  {len(r['problems'])} problem(s):")
+        lines += [f"    {p}" for p in r["problems"]]
     return "\n".join(lines)

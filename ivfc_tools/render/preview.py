@@ -10,9 +10,22 @@ from pathlib import Path
 import numpy as np
 
 from .. import conventions as cv
+from ..fsutil import atomic_path
 from ..shards.exr import read_exr
 from ..shards.reader import decode_members, iter_shard
 from ..shards.sample import SampleMeta
+
+
+SHOWN = (*(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]), *cv.MASK_CHANNELS)
+"""The channels a row shows."""
+
+
+def _checked(ch: dict, where: str) -> dict:
+    """``ch`` if it has every shown channel, else ValueError naming the sample."""
+    lacking = [c for c in SHOWN if c not in ch]
+    if lacking:
+        raise ValueError(f"{where}: lacks channel(s) {', '.join(lacking)}")
+    return ch
 
 
 def iter_samples(path, n: int):
@@ -21,7 +34,7 @@ def iter_samples(path, n: int):
     path = Path(path)
     if path.is_file() and path.suffix != ".tar":
         ch, meta = read_exr(path)
-        yield ch, (SampleMeta.from_dict(meta, str(path)) if meta else None), None
+        yield _checked(ch, str(path)), (SampleMeta.from_dict(meta, str(path)) if meta else None), None
         return
     tars = sorted(path.glob("*.tar")) if path.is_dir() else [path]
     if not tars:
@@ -31,8 +44,9 @@ def iter_samples(path, n: int):
         for key, members in iter_shard(tar):
             if k >= n:
                 return
-            smp = decode_members(members, f"{tar}: sample {key}")
-            yield smp.channels, smp.meta, smp.rgb
+            where = f"{tar}: sample {key}"
+            smp = decode_members(members, where)
+            yield _checked(smp.channels, f"{where}: {cv.MEMBER_MAPS}"), smp.meta, smp.rgb
             k += 1
 
 
@@ -46,7 +60,8 @@ def mask_image(ch: dict) -> np.ndarray:
 
 
 def contact_sheet(path, out, n: int = 16) -> int:
-    """Write the sheet PNG to ``out``; returns the number of rows."""
+    """Write the sheet PNG to ``out`` (atomically: nothing, not even a temporary file, is left if it fails); returns
+    the number of rows. ValueError naming ``out`` if it cannot be written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -72,9 +87,12 @@ def contact_sheet(path, out, n: int = 16) -> int:
         axes[r, 0].set_ylabel(label, fontsize=7)
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
-    tmp.replace(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=80, format="png")
+    except OSError as e:
+        raise ValueError(f"{out}: cannot write ({e.strerror or e})") from None
+    finally:
+        plt.close(fig)
     return len(rows)

@@ -1,7 +1,9 @@
 """Reading webdataset tar shards: the one tar iterator of every reader (train, inspect, preview, tests).
 
 A sample is the run of consecutive tar members sharing a key; member name = ``<key>.<suffix>`` with the key
-everything before the first dot of the file name (webdataset's ``base_plus_ext``). Non-file members are ignored.
+everything before the first dot of the file name (webdataset's ``base_plus_ext``). Non-file members are ignored;
+a member named outside the shard (absolute, or with a ``..`` part: what a crafted tar would extract elsewhere) is
+refused.
 Every problem raises :class:`ShardError` with one line naming the shard (and the sample).
 """
 from __future__ import annotations
@@ -15,7 +17,7 @@ from PIL import Image
 
 from .. import conventions as cv
 from . import ShardError
-from .exr import read_exr
+from .exr import ExrError, read_exr
 from .sample import Sample, SampleMeta
 
 MEMBERS = (cv.MEMBER_JSON, cv.MEMBER_MAPS, cv.MEMBER_RGB)
@@ -49,6 +51,8 @@ def iter_shard(path, first: int = 0, stride: int = 1,
                 if not m.isfile():
                     continue
                 key, suffix = split_name(m.name)
+                if unsafe_name(m.name):
+                    raise ShardError(f"{path}: member {m.name!r} is named outside the shard (absolute or '..')")
                 if not key or not suffix:
                     raise ShardError(f"{path}: member {m.name!r} is not named <key>.<suffix>")
                 if key != cur:
@@ -71,6 +75,11 @@ def iter_shard(path, first: int = 0, stride: int = 1,
             yield cur, members
 
 
+def unsafe_name(name: str) -> bool:
+    """Whether a tar member name points outside its archive: absolute, or with a ``..`` part."""
+    return name.startswith(("/", "\\")) or ".." in name.replace("\\", "/").split("/")
+
+
 def count_samples(path) -> int:
     """Number of samples of a shard, from its member headers only."""
     return sum(1 for _ in iter_shard(path, suffixes=()))
@@ -84,8 +93,11 @@ def decode_members(members: dict[str, bytes], where: str) -> Sample:
         raise ShardError(f"{where}: missing member(s) {', '.join(missing)}")
     meta = SampleMeta.from_json(members[cv.MEMBER_JSON], where)
     try:
-        channels, _ = read_exr(members[cv.MEMBER_MAPS])
+        channels, _ = read_exr(members[cv.MEMBER_MAPS], label=f"{where}: {cv.MEMBER_MAPS}")
+    except ExrError as e:  # its message names the member
+        raise ShardError(str(e)) from None
+    try:
         rgb = np.asarray(Image.open(io.BytesIO(members[cv.MEMBER_RGB])).convert("RGB"))
-    except Exception as e:  # EXR or PNG decoding
-        raise ShardError(f"{where}: cannot decode ({e})") from None
+    except Exception as e:  # PNG decoding (PIL raises many kinds)
+        raise ShardError(f"{where}: {cv.MEMBER_RGB}: cannot decode ({type(e).__name__})") from None
     return Sample(meta, channels, rgb)
