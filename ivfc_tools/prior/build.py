@@ -10,7 +10,8 @@ Layout written under ``out``::
     spd_ae.pt                     (method spd-ae) autoencoder state_dict + category embeddings
     manifest.json                 method, parameters, input hashes, package versions, output hashes
 
-Each category folder is written under a temporary name and swapped in when complete; the manifest last.
+The whole tree is written beside ``out`` and swapped in when complete (prior.publish); inside it, each category
+folder is written under a temporary name and the manifest last.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from tqdm import tqdm
 from ..errors import IvfcError
 from ..conventions import CATEGORIES
 from ..meshio import farthest_point_sampling, file_sha256
-from . import chamfer, consensus, loading, report
+from . import chamfer, consensus, loading, publish, report
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
 MUG_FRAMES = ("nocs", "spd")
@@ -141,7 +142,21 @@ def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: di
     return rep
 
 
-def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
+def build_priors(out, *args, **kwargs) -> dict:
+    """Build priors and consensus meshes (see :func:`_build_into` for the arguments) into a new tree beside
+    ``out`` that then replaces it as a whole (prior.publish): a build that fails or is killed leaves ``out`` as it
+    was. Returns the manifest dict (also written)."""
+    final = Path(out)
+    new = publish.stage(final)
+    try:
+        manifest = _build_into(new, *args, **kwargs)
+        publish.swap_in(new, final)
+    finally:
+        publish.discard(new)
+    return manifest
+
+
+def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
                  spd_file=None, n_points: int = 1024, poisson_depth: int = 8, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
                  ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,

@@ -17,7 +17,7 @@ from .. import conventions as cv
 from ..fsutil import file_sha256
 from ..shards import ShardError
 from ..shards.exr import ExrError, read_exr, read_exr_meta
-from ..shards.reader import MEMBERS, count_samples, decode_members, iter_shard
+from ..shards.reader import MEMBERS, decode_members, iter_shard
 from ..shards.sample import SampleMeta
 
 CHANNELS = (*(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]), *cv.MASK_CHANNELS, cv.DEPTH_CHANNEL)

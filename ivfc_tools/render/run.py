@@ -21,6 +21,7 @@ from .. import conventions as cv
 from ..fsutil import package_versions
 from ..outlock import LockError, hold
 from ..prior.store import PriorStoreError, load_consensus, priors_hash
+from ..prior.verify import verify_consensus
 from ..procpool import WorkerError
 from ..shards.splitting import SplittingWriter
 from ..shards import ShardError
@@ -91,6 +92,7 @@ def _load_priors(priors: Path, categories: list[str]) -> tuple[dict, str]:
     to every worker; fails early and clearly (nothing renders without a prior)."""
     try:
         meshes = {c: load_consensus(priors, c) for c in categories}
+        verify_consensus(priors, categories)
         phash = priors_hash(priors, categories)
     except (PriorStoreError, OSError, ValueError) as e:
         raise RenderError(str(e)) from None

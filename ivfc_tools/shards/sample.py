@@ -25,6 +25,8 @@ def _array(v, shape: tuple[int, ...], name: str) -> np.ndarray:
     a = np.asarray(v, dtype=np.float64)
     if a.shape != shape:
         raise ValueError(f"{name} has shape {a.shape}, expected {shape}")
+    if not np.isfinite(a).all():  # a NaN pose would train to a NaN loss
+        raise ValueError(f"{name} is not finite")
     return a
 
 
@@ -143,7 +145,7 @@ class SampleMeta:
                 key=str(d["key"]), dataset=str(d["dataset"]), split=str(d["split"]), frame=str(d["frame"]),
                 index=int(d["index"]), instance_id=int(d["instance_id"]), class_id=int(d["class_id"]),
                 category=str(d["category"]), model=None if d["model"] is None else str(d["model"]),
-                R=_array(d["R"], (3, 3), "R"), t=_array(d["t"], (3,), "t"), s=float(d["s"]),
+                R=_array(d["R"], (3, 3), "R"), t=_array(d["t"], (3,), "t"), s=float(_array(d["s"], (), "s")),
                 size=_array(d["size"], (3,), "size"), K=_array(d["K"], (3, 3), "K"), bbox_xyxy=bbox,
                 crop=CropMeta.from_dict(d["crop"]), handle_visible=bool(d.get("handle_visible", True)),
                 visib_fract=None if vf is None else float(vf), has_nocs=bool(d.get("has_nocs", True)),

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pickle
 import random
 import re
@@ -28,6 +27,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from ..errors import IvfcError, one_line
+from ..fsutil import atomic_path, write_text
 from ..safeload import UnsafePickleError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
 from .losses import compute_losses
@@ -175,8 +175,10 @@ def build_model(mcfg: ModelConfig, seed: int, pretrained: str | None = None) -> 
         from .backbones import load_pretrained
         try:
             load_pretrained(model, pretrained)
-        except (OSError, RuntimeError) as e:
-            raise TrainError(f"{pretrained}: cannot load pretrained weights ({e})") from None
+        except Exception as e:  # missing, garbage, refused by weights_only, shapes that disagree
+            raise TrainError(f"{pretrained}: cannot load pretrained weights ({type(e).__name__}: "
+                             f"{_weights_only_reason(e) if isinstance(e, pickle.UnpicklingError) else one_line(e)})"
+                             ) from None
     return model
 
 
@@ -212,19 +214,52 @@ def _set_rng_state(st: dict) -> None:
 
 
 def save_atomic(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    """``torch.save`` through a unique temporary file (removed on failure: a full disk leaves no ``.tmp``);
+    TrainError naming ``path`` if it cannot be written."""
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(obj, tmp)
+    except OSError as e:
+        raise TrainError(f"{path}: cannot write ({e.strerror or one_line(e)})") from None
+    except RuntimeError as e:  # torch's zip writer reports a full disk as RuntimeError
+        raise TrainError(f"{path}: cannot write ({one_line(e)})") from None
 
 
 def _trim_log(path: Path, last_iter: int) -> None:
     """Drop log lines past the checkpoint (written after it by a run that then died)."""
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["iter"] <= last_iter]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(ln + "\n" for ln in keep))
-    os.replace(tmp, path)
+    keep = []
+    for n, ln in enumerate(path.read_text().splitlines(), 1):
+        try:
+            if ln.strip() and json.loads(ln)["iter"] <= last_iter:
+                keep.append(ln)
+        except (ValueError, KeyError, TypeError):  # a line cut by a kill is past the checkpoint: dropped
+            pass
+    _write(path, "".join(ln + "\n" for ln in keep))
+
+
+def _write(path: Path, text: str) -> None:
+    """fsutil.write_text; TrainError naming ``path`` if it cannot be written."""
+    try:
+        write_text(path, text)
+    except OSError as e:
+        raise TrainError(f"{path}: cannot write ({e.strerror or one_line(e)})") from None
+
+
+def _check_saved_config(path: Path, saved: dict) -> None:
+    """On --resume: ``config.json`` must describe the checkpoint's model and data (its ``model`` and
+    ``mean_sizes`` equal the checkpoint's); TrainError if it is unreadable or differs."""
+    try:
+        on_disk = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise TrainError(f"{path}: missing (the run's config); cannot resume") from None
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise TrainError(f"{path}: unreadable run config ({type(e).__name__}: {one_line(e)}); cannot resume") from None
+    want = json.loads(json.dumps(saved))
+    if not isinstance(on_disk, dict) or any(on_disk.get(k) != want.get(k) for k in ("model", "mean_sizes")):
+        raise TrainError(f"{path}: differs from the config in {path.with_name(CHECKPOINT)} (edited or corrupt); "
+                         "cannot resume")
 
 
 def _unsafe_globals(path) -> list[str]:
@@ -279,7 +314,10 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
     ckpt_path = run / CHECKPOINT
     if ckpt_path.exists() and not resume:
         raise TrainError(f"{run}: already holds a checkpoint; pass --resume to continue it or choose another --out")
-    run.mkdir(parents=True, exist_ok=True)
+    try:
+        run.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TrainError(f"{run}: cannot create ({e.strerror or one_line(e)})") from None
     device = pick_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
@@ -287,6 +325,7 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
         saved = ckpt["config"]
+        _check_saved_config(run / CONFIG, saved)
         for k in ("batch_size", "workers", "seed", "preset", "variant", "oracle"):
             if saved["train"][k] != getattr(cfg, k):
                 raise TrainError(f"{ckpt_path}: was trained with {k}={saved['train'][k]!r}, not {getattr(cfg, k)!r}")
@@ -321,9 +360,7 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
         _trim_log(run / LOG, it)
     else:
         (run / LOG).unlink(missing_ok=True)
-        tmp = run / (CONFIG + ".tmp")
-        tmp.write_text(json.dumps(config, indent=1) + "\n")
-        os.replace(tmp, run / CONFIG)
+        _write(run / CONFIG, json.dumps(config, indent=1) + "\n")
 
     def checkpoint():
         save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
@@ -345,6 +382,9 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
                 batch = to_device(batch, device)
                 out = model(batch)
                 losses = compute_losses(out, batch, mcfg)
+                if not torch.isfinite(losses["total"]):
+                    raise TrainError(f"{cfg.shards[0]}: loss {float(losses['total'])} at iteration {it + 1} "
+                                     f"(epoch {epoch}, batch {in_epoch}); the last checkpoint is kept")
                 opt.zero_grad()
                 losses["total"].backward()
                 if cfg.clip:
