@@ -65,6 +65,9 @@ def run_render(frames, cfg: RenderConfig, clock=NO_CLOCK) -> RenderResult:
             return _run_render(frames, cfg, clock)
     except LockError as e:
         raise RenderError(str(e)) from None
+    except MemoryError:  # e.g. a huge --map-size: the buffers do not fit
+        raise RenderError(f"{cfg.out}: out of memory with --map-size {cfg.params.map_size} --rgb-size "
+                          f"{cfg.params.rgb_size} (nothing complete lost)") from None
 
 
 def _run_render(frames, cfg: RenderConfig, clock) -> RenderResult:

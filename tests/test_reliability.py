@@ -1,0 +1,318 @@
+"""Hostile and unlucky input across the commands: each case ends with exit != 0 and one error line naming the file
+(no traceback), and nothing already written changes. Dropped input is counted and fails the run past
+--max-skip-fraction; OUT is locked against a second render; stale state never blocks a new run; the priors a
+render uses are the ones their manifest hashes."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from helpers import datasets_fixtures as F
+from helpers.hostile import (edited_shard, fails_with_one_line, first_key, small_tmpfs, tar_members, tree,
+                             unwritable_dir, write_tar)
+from helpers.render_fixtures import make_scenes, write_priors
+from ivfc_tools import conventions as cv
+from ivfc_tools.cli import main
+from ivfc_tools.outlock import hold
+from ivfc_tools.render.config import RenderConfig, RenderError
+from ivfc_tools.render.maps import MapParams
+from ivfc_tools.render.run import run_render
+from test_train_data_shards import write_shards
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """(pristine fixture dataset, priors for all categories, a valid shard of 4 samples)."""
+    root, _ = F.build()
+    tmp = tmp_path_factory.mktemp("reliability")
+    (shard,) = write_shards(tmp / "shards", 4, per_shard=4, seed=3)
+    return root, write_priors(tmp / "PRIORS", cv.CATEGORIES), Path(shard)
+
+
+@pytest.fixture
+def ds(base, tmp_path):
+    return shutil.copytree(base[0], tmp_path / "data")
+
+
+def _render_args(root, priors, out, *extra):
+    return ["render", "--dataset", "real275", "--root", root, "--split", "train", "--priors", priors, "--out", out,
+            "--map-size", "16", "--rgb-size", "32", *extra]
+
+
+def _ok(args):
+    r = CliRunner().invoke(main, [str(a) for a in args])
+    assert r.exit_code == 0, r.output
+    return r.output
+
+
+# ------------------------------------------------------------------------------------------ render: skips
+def test_every_mask_unreadable_fails_and_says_so(ds, base, tmp_path):
+    for m in (ds / "Real" / "train").rglob("*_mask.png"):
+        m.write_bytes(b"not a png")
+    out = tmp_path / "out"
+    err = fails_with_one_line(_render_args(ds, base[1], out), out / "manifest.json", "no instance could be rendered",
+                              "_mask.png")
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["totals"]["samples"] == 0 and man["failed"] in err
+    assert all(s["kind"] != "error" or "_mask.png" in s["path"] for s in man["reader_skipped"])
+
+
+def test_skips_counted_by_class_and_limited(ds, base, tmp_path):
+    """One broken model, used by 2 of the split's 14 instances: 2/14 > 5 % fails; the console counts them by class
+    and names them; a looser --max-skip-fraction renders the rest with exit 0."""
+    model = ds / "obj_models" / "real_train" / "bowl_white.obj"
+    model.write_text("v 0 0 0\n")
+    out = tmp_path / "out"
+    fails_with_one_line(_render_args(ds, base[1], out), out / "manifest.json", "--max-skip-fraction 5 %")
+    man = json.loads((out / "manifest.json").read_text())
+    assert len(man["skipped"]) == 2 and man["failed"] and man["totals"]["samples"] == 12
+    assert all(s["reason"].startswith("model: ") and "bowl_white.obj" in s["reason"] for s in man["skipped"])
+    text = _ok(_render_args(ds, base[1], tmp_path / "out2", "--max-skip-fraction", "0.15"))
+    assert "skipped: 2 model, 2 reader filter" in text
+    assert all(f"model: {s['key']}: model: " in text for s in man["skipped"])
+    man2 = json.loads((tmp_path / "out2" / "manifest.json").read_text())
+    assert man2["failed"] is None and man2["totals"]["samples"] == 12
+
+
+def test_export_records_its_skips(ds, base, tmp_path):
+    (ds / "obj_models" / "real_train" / "mug_blue.obj").write_text("garbage\n")
+    out = tmp_path / "gp"
+    args = ["export", "--dataset", "real275", "--root", ds, "--split", "train", "--priors", base[1], "--out", out,
+            "--maps", "nocs"]
+    fails_with_one_line(args, out / "export.json", "inputs broken")
+    rec = json.loads((out / "export.json").read_text())
+    assert rec["planned"] == 14 and rec["pngs"] == 14 - len(rec["skipped"]) and len(rec["skipped"]) >= 1
+    assert all("mug_blue.obj" in s["reason"] for s in rec["skipped"])
+    assert {s["kind"] for s in rec["reader_skipped"]} == {"filter"}
+
+
+def test_datasets_check_loads_the_models(ds):
+    model = ds / "obj_models" / "real_train" / "can_cola.obj"
+    model.write_bytes(b"\x00\x01garbage")
+    r = CliRunner().invoke(main, ["datasets", "check", "--dataset", "real275", "--root", str(ds), "--split",
+                                  "train"])
+    assert r.exit_code == 1 and f"ERROR {model}: unusable model" in r.output, r.output
+
+
+# ------------------------------------------------------------------------------------------ render: OUT
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scenes")
+    return root, make_scenes(root, n_frames=2, per_frame=2, seed=5)
+
+
+def _cfg(root, out, **kw):
+    return RenderConfig(dataset="real275", split="test", root=str(root), priors=root / "PRIORS", out=out,
+                        params=MapParams(map_size=16, rgb_size=32), shard_size=2, progress=False, **kw)
+
+
+def test_lock_refuses_a_second_render_but_not_partitions(scenes, tmp_path):
+    root, frames = scenes
+    out = tmp_path / "o"
+    with hold(out):   # another render running on OUT
+        before = tree(out)
+        with pytest.raises(RenderError, match=rf"^{out}: another render holds it \(pid \d+ on "):
+            run_render(frames, _cfg(root, out))
+        assert tree(out) == before
+    with hold(out, shared=True):   # a partition running: the other partition renders beside it
+        res = run_render(frames, _cfg(root, out, num_shards=2, shard_index=1))
+        assert res.shards_rendered == ["real275-test-000001.tar"]
+        with pytest.raises(RenderError, match="another render holds it"):
+            run_render(frames, _cfg(root, out, resume=True))
+    res = run_render(frames, _cfg(root, out, resume=True))   # nobody holds it now
+    assert res.shards_rendered == ["real275-test-000000.tar"] and (out / "manifest.json").is_file()
+    assert not (out / ".lock").exists()
+
+
+def test_stale_state_never_blocks_and_corrupt_state_is_one_line(scenes, tmp_path):
+    root, frames = scenes
+    out = tmp_path / "o"
+    state = out / ".ivfc-render" / "params.json"
+    state.parent.mkdir(parents=True)
+    state.write_text(json.dumps({"map_size": 999}))   # a run that died before its first shard
+    run_render(frames, _cfg(root, out))
+    assert json.loads(state.read_text())["map_size"] == 16
+    state.write_text("[1, 2]")                        # now beside real shards: refused, nothing changed
+    before = tree(out)
+    with pytest.raises(RenderError, match=rf"^{state}: unreadable render state \(a JSON list"):
+        run_render(frames, _cfg(root, out, resume=True))
+    assert tree(out) == before
+
+
+def test_unwritable_and_full_out(base, tmp_path):
+    root, priors, _ = base
+    with unwritable_dir(tmp_path) as ro:
+        fails_with_one_line(_render_args(root, priors, ro), ro, "cannot")
+    with small_tmpfs(tmp_path / "full", size="24k") as full:
+        if full is None:
+            pytest.skip("cannot mount a tmpfs here")
+        out = full / "o"
+        fails_with_one_line(_render_args(root, priors, out), "No space left on device", out)
+        assert not list(out.glob("*.tar")) and not list(out.rglob("*.tmp")) and not list(out.rglob(".*.tmp"))
+
+
+def test_huge_map_size_is_one_line(base, tmp_path):
+    root, priors, _ = base
+    args = _render_args(root, priors, tmp_path / "o")
+    args[args.index("--map-size") + 1] = "100000"
+    fails_with_one_line(args, "out of memory", "--map-size 100000")
+
+
+# ------------------------------------------------------------------------------------------ priors
+def test_render_refuses_mixed_or_corrupt_priors(base, tmp_path):
+    from ivfc_tools.fsutil import file_sha256
+
+    root, priors0, _ = base
+    priors = shutil.copytree(priors0, tmp_path / "P")
+    cats = {c: {"files": {"consensus.obj": file_sha256(priors / c / "consensus.obj")}} for c in cv.CATEGORIES}
+    (priors / "manifest.json").write_text(json.dumps({"categories": cats}))
+    _ok(_render_args(root, priors, tmp_path / "ok"))
+    shutil.copy(priors / "mug" / "consensus.obj", priors / "bowl" / "consensus.obj")   # another build's mesh
+    fails_with_one_line(_render_args(root, priors, tmp_path / "o1"), priors / "bowl" / "consensus.obj",
+                        "differs from the hash")
+    (priors / "manifest.json").write_text("[1, 2")
+    fails_with_one_line(_render_args(root, priors, tmp_path / "o2"), priors / "manifest.json", "invalid JSON")
+    (priors / "manifest.json").write_text("[1, 2]")
+    fails_with_one_line(_render_args(root, priors, tmp_path / "o3"), priors / "manifest.json",
+                        "not a priors manifest")
+    assert not (tmp_path / "o3").exists() or not list((tmp_path / "o3").glob("*.tar"))
+
+
+# ------------------------------------------------------------------------------------------ shards: inspect, preview
+def _json_edit(fn):
+    def edit(members):
+        out = []
+        for name, data in members:
+            if name.endswith(".json"):
+                d = json.loads(data)
+                fn(d)
+                data = json.dumps(d).encode()
+            out.append((name, data))
+        return out
+    return edit
+
+
+def _set(field, value):
+    return _json_edit(lambda d: d.__setitem__(field, value))
+
+
+def _drop_channel(members):
+    from ivfc_tools.shards.exr import read_exr, write_exr
+
+    out = []
+    for name, data in members:
+        if name.endswith(".maps.exr"):
+            ch, meta = read_exr(data)
+            del ch["ivfc.G"]
+            data = write_exr(None, ch, meta)
+        out.append((name, data))
+    return out
+
+
+HOSTILE_SHARDS = {
+    "junk-member": (lambda m: m + [("notes.txt", b"hello")], "unexpected txt"),
+    "no-suffix": (lambda m: m + [("README", b"x")], "'README' is not named <key>.<suffix>"),
+    "traversal": (lambda m: [("../../" + n, b) for n, b in m], "is named outside the shard"),
+    "absolute": (lambda m: m + [("/etc/evil.json", b"{}")], "is named outside the shard"),
+    "bad-rgb": (lambda m: [(n, b"\x89PNG\r\n\x1a\n" + b"\0" * 20 if n.endswith(".rgb.png") else b) for n, b in m],
+                "rgb.png: cannot decode"),
+    "bad-json": (lambda m: [(n, b"{" if n.endswith(".json") else b) for n, b in m], "bad sample JSON"),
+    "bad-exr": (lambda m: [(n, b"v/1\x01" + b"\0" * 40 if n.endswith(".exr") else b) for n, b in m],
+                "maps.exr: "),
+    "missing-channel": (_drop_channel, "ivfc.G"),
+    "no-K": (_json_edit(lambda d: d.pop("K")), "no field 'K'"),
+    "class-99": (_set("class_id", 99), "class_id 99"),
+    "nan-pose": (_json_edit(lambda d: d["t"].__setitem__(0, float("nan"))), "t is not finite"),
+    "truncated": (None, "truncated or corrupt"),
+    "zero": (None, "not a readable tar shard"),
+}
+
+
+def _hostile_shard(name, good: Path, tmp_path) -> Path:
+    p = tmp_path / name / good.name
+    p.parent.mkdir()
+    edit, _ = HOSTILE_SHARDS[name]
+    if name == "truncated":
+        p.write_bytes(good.read_bytes()[:good.stat().st_size // 2 + 100])
+    elif name == "zero":
+        p.write_bytes(b"")
+    else:
+        edited_shard(good, p, edit)
+    return p
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE_SHARDS))
+def test_inspect_preview_train_on_hostile_shards(name, base, tmp_path):
+    shard = _hostile_shard(name, base[2], tmp_path)
+    _, why = HOSTILE_SHARDS[name]
+    before = tree(tmp_path)
+    fails_with_one_line(["inspect", shard], shard, why, code=1)
+    if name != "junk-member":  # extra members are the reader's to ignore (webdataset does)
+        fails_with_one_line(["preview", shard, "--out", tmp_path / "sheet.png"], shard, why)
+        fails_with_one_line(["train", "--shards", shard.parent, "--out", tmp_path / "run", "--iters", "2",
+                             "--batch-size", "2", "--quiet"], shard, why)
+    assert tree(tmp_path) == before | {k: v for k, v in tree(tmp_path).items() if k.parts[0] == "run"}
+    assert not (tmp_path / "sheet.png").exists() and not list(tmp_path.rglob("*.tmp*"))
+
+
+def test_inspect_flags_a_render_folder_that_differs_from_its_manifest(scenes, tmp_path):
+    root, frames = scenes
+    out = tmp_path / "o"
+    run_render(frames, _cfg(root, out))
+    r = CliRunner().invoke(main, ["inspect", str(out)])
+    assert r.exit_code == 0 and "ok" in r.output, r.output
+    tar = out / "real275-test-000001.tar"
+    members = tar_members(tar)
+    write_tar(tar, members[:3])   # one sample less, still a valid tar
+    fails_with_one_line(["inspect", out], tar, "differs from", code=1)
+    (out / "manifest.json").write_text("[]")
+    fails_with_one_line(["inspect", out], out / "manifest.json", "not a render manifest")
+    (out / "manifest.json").write_text("{")
+    fails_with_one_line(["inspect", out], out / "manifest.json", "invalid JSON")
+
+
+def test_preview_unwritable_or_full_out(base, tmp_path):
+    shard = base[2]
+    with unwritable_dir(tmp_path) as ro:
+        fails_with_one_line(["preview", shard, "--out", ro / "s.png"], ro / "s.png", "cannot write")
+    with small_tmpfs(tmp_path / "full", size="8k") as full:
+        if full is None:
+            pytest.skip("cannot mount a tmpfs here")
+        fails_with_one_line(["preview", shard, "--out", full / "s.png"], full / "s.png", "No space left")
+        assert not list(full.iterdir())   # no temporary file left
+
+
+def test_key_helper(base):
+    assert first_key(base[2]) == cv.sample_key("scene_1/0000", 0)
+
+
+# ------------------------------------------------------------------------------------------ train
+@pytest.fixture(scope="module")
+def trained(base, tmp_path_factory):
+    run = tmp_path_factory.mktemp("train") / "run"
+    _ok(["train", "--shards", base[2], "--out", run, "--iters", "2", "--batch-size", "2", "--quiet"])
+    return run
+
+
+def test_resume_refuses_a_corrupt_config(trained, base, tmp_path):
+    run = shutil.copytree(trained, tmp_path / "run")
+    args = ["train", "--shards", base[2], "--out", run, "--iters", "4", "--batch-size", "2", "--quiet", "--resume"]
+    for text, why in (("{", "unreadable run config"), ("[]", "differs from the config"),
+                      (json.dumps({**json.loads((run / "config.json").read_text()), "model": {}}), "differs")):
+        (run / "config.json").write_text(text)
+        before = tree(run)
+        fails_with_one_line(args, run / "config.json", why)
+        assert tree(run) == before
+
+
+def test_train_bad_pretrained_and_unwritable_out(base, tmp_path):
+    garbage = tmp_path / "weights.pth"
+    garbage.write_bytes(np.random.default_rng(0).bytes(300))
+    fails_with_one_line(["train", "--shards", base[2], "--out", tmp_path / "r", "--iters", "2", "--batch-size", "2",
+                         "--quiet", "--pretrained", garbage], garbage, "cannot load pretrained weights")
+    with unwritable_dir(tmp_path) as ro:
+        fails_with_one_line(["train", "--shards", base[2], "--out", ro, "--iters", "2", "--batch-size", "2",
+                             "--quiet"], ro, "cannot")
