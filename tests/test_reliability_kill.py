@@ -1,5 +1,6 @@
 """Kills: a kill -9 of ``ivfc render --workers 2`` while its loader processes read the split leaves no process
 behind (the loaders, the render workers' fork server and its helpers all end within seconds)."""
+import json
 import os
 import signal
 import subprocess
@@ -78,3 +79,46 @@ def test_kill_during_reading_leaves_no_process(tmp_path):
             os.kill(pid, signal.SIGKILL)
         log.close()
     assert not list((tmp_path / "out").glob("*.tar"))
+
+
+def _consistent(priors: Path) -> bool:
+    """Every file the priors manifest hashes has that hash (a tree from one build)."""
+    from ivfc_tools.fsutil import file_sha256
+
+    man = json.loads((priors / "manifest.json").read_text())
+    return all(file_sha256(priors / c / f) == h for c, e in man["categories"].items() for f, h in e["files"].items())
+
+
+def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
+    """build-prior over an existing PRIORS (other --poisson-depth: other meshes), killed at several points, leaves
+    the old tree byte for byte or a complete new one; the next build removes the dead builds' stages."""
+    from click.testing import CliRunner
+
+    from helpers.hostile import tree
+    from ivfc_tools.cli import main
+    from ivfc_tools.data import SPD_MEAN_POINTS
+
+    priors = tmp_path / "PRIORS"
+    args = ["build-prior", "--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--out", str(priors),
+            "--categories", "bowl,mug"]
+    r = CliRunner().invoke(main, [*args, "--poisson-depth", "6"])
+    assert r.exit_code == 0, r.output
+    old = tree(priors)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    outcomes = []
+    for delay in (0.3, 2.0, 4.0):
+        p = subprocess.Popen([sys.executable, "-c", "from ivfc_tools.cli import main; main()", *args], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stage = tmp_path / f".PRIORS.new-{p.pid}"
+        assert _wait(lambda: stage.exists() or p.poll() is not None, 60)
+        time.sleep(delay)
+        p.kill()
+        p.wait()
+        now = tree(priors)
+        assert now == old or (_consistent(priors) and now != old), f"mixed PRIORS after a kill at {delay} s"
+        outcomes.append(now == old)
+    assert outcomes[0]  # (killed while still copying/building: the old tree)
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    assert _consistent(priors) and tree(priors) != old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["PRIORS"]  # no stage of the killed builds left
