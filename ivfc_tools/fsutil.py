@@ -98,3 +98,32 @@ def package_versions(names, *, python: bool = False) -> dict[str, str]:
         except md.PackageNotFoundError:
             pass
     return out
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists (on this host)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_dead_leftovers(folder, prefix: str) -> list[Path]:
+    """Remove the entries ``<prefix><pid>[-…]`` of ``folder`` whose process ``pid`` is gone (temporary trees of
+    a run that was killed); returns them. Entries of live processes (and of this one) are kept."""
+    import glob
+    import shutil
+
+    gone = []
+    for p in Path(folder).glob(glob.escape(prefix) + "*"):
+        pid = p.name[len(prefix):].split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not pid_alive(int(pid)):
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            gone.append(p)
+    return gone

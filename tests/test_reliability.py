@@ -316,3 +316,23 @@ def test_train_bad_pretrained_and_unwritable_out(base, tmp_path):
     with unwritable_dir(tmp_path) as ro:
         fails_with_one_line(["train", "--shards", base[2], "--out", ro, "--iters", "2", "--batch-size", "2",
                              "--quiet"], ro, "cannot")
+
+
+def test_leftovers_of_dead_runs_are_removed_only(tmp_path):
+    """Temporary trees named with a dead process's pid go; those of live processes (and this one) stay."""
+    import os
+    import subprocess
+    import sys
+
+    from ivfc_tools.fsutil import remove_dead_leftovers
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    dead = tmp_path / f"data.tmp-{p.pid}-x1"
+    (dead / "sub").mkdir(parents=True)
+    mine, live, other = (tmp_path / f"data.tmp-{os.getpid()}-y", tmp_path / f"data.tmp-{os.getppid()}",
+                         tmp_path / "data.tmp-notapid")
+    for d in (mine, live, other):
+        d.mkdir()
+    assert remove_dead_leftovers(tmp_path, "data.tmp-") == [dead]
+    assert sorted(x.name for x in tmp_path.iterdir()) == sorted(x.name for x in (mine, live, other))

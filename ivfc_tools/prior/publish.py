@@ -11,26 +11,10 @@ import shutil
 import sys
 from pathlib import Path
 
+from ..fsutil import remove_dead_leftovers
+
 _RENAME_EXCHANGE = 2   # <linux/fs.h>
 _AT_FDCWD = -100
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _leftovers(final: Path):
-    """Stage and old trees beside ``final`` left by builds that died (their pid is gone)."""
-    for p in final.parent.glob(f".{final.name}.*-*"):
-        kind, _, pid = p.name[len(final.name) + 2:].rpartition("-")
-        if kind in ("new", "old") and pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
-            yield p
 
 
 def stage(final) -> Path:
@@ -38,8 +22,8 @@ def stage(final) -> Path:
     removed first."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    for p in _leftovers(final):
-        shutil.rmtree(p, ignore_errors=True)
+    for tag in ("new", "old"):
+        remove_dead_leftovers(final.parent, f".{final.name}.{tag}-")
     new = final.with_name(f".{final.name}.new-{os.getpid()}")
     shutil.rmtree(new, ignore_errors=True)
     if final.is_dir():

@@ -56,11 +56,14 @@ def synth(out: Path, scale: str, seed: int, layouts: str, overwrite: bool, worke
     from tqdm import tqdm
 
     from . import layouts as lay
+    from ..fsutil import remove_dead_leftovers
 
     out = Path(out).absolute()
     _check_out(out, overwrite)
-    try:
-        tmp = Path(tempfile.mkdtemp(prefix=out.name + ".tmp-", dir=out.parent))
+    try:  # (trees of killed runs, named with their pid, are removed first)
+        for tag in ("tmp", "old"):
+            remove_dead_leftovers(out.parent, f"{out.name}.{tag}-")
+        tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-{os.getpid()}-", dir=out.parent))
     except OSError as e:
         raise click.ClickException(f"{out}: cannot create a directory beside it ({e.strerror})") from None
     t0 = time.time()
@@ -70,7 +73,7 @@ def synth(out: Path, scale: str, seed: int, layouts: str, overwrite: bool, worke
             info = lay.generate(tmp, scale, seed, layouts, progress=bar, workers=workers)
         old = None
         if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=out.name + ".old-", dir=out.parent))
+            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-{os.getpid()}-", dir=out.parent))
             os.rename(out, old / "d")
         os.rename(tmp, out)
         if old is not None:
