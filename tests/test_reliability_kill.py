@@ -90,8 +90,9 @@ def _consistent(priors: Path) -> bool:
 
 
 def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
-    """build-prior over an existing PRIORS (other --poisson-depth: other meshes), killed at several points, leaves
-    the old tree byte for byte or a complete new one; the next build removes the dead builds' stages."""
+    """build-prior over an existing PRIORS (other --poisson-depth: other meshes), killed 0.3 s after its start and
+    at 0.5, 0.8 and 1.1 times the first build's duration (while it writes its meshes), leaves the old tree byte for
+    byte or a complete new one; the next build removes the dead builds' stages."""
     from click.testing import CliRunner
 
     from helpers.hostile import tree
@@ -101,23 +102,23 @@ def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
     priors = tmp_path / "PRIORS"
     args = ["build-prior", "--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--out", str(priors),
             "--categories", "bowl,mug"]
+    t0 = time.monotonic()
     r = CliRunner().invoke(main, [*args, "--poisson-depth", "6"])
     assert r.exit_code == 0, r.output
+    took = time.monotonic() - t0   # the rebuild (depth 8, plus start-up) takes longer: these kills fall inside it
     old = tree(priors)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     outcomes = []
-    for delay in (0.3, 2.0, 4.0):
+    for delay in (0.3, 0.5 * took, 0.8 * took, 1.1 * took):
         p = subprocess.Popen([sys.executable, "-c", "from ivfc_tools.cli import main; main()", *args], env=env,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        stage = tmp_path / f".PRIORS.new-{p.pid}"
-        assert _wait(lambda: stage.exists() or p.poll() is not None, 60)
         time.sleep(delay)
         p.kill()
         p.wait()
         now = tree(priors)
         assert now == old or (_consistent(priors) and now != old), f"mixed PRIORS after a kill at {delay} s"
         outcomes.append(now == old)
-    assert outcomes[0]  # (killed while still copying/building: the old tree)
+    assert outcomes[0]  # (killed at its start: the old tree)
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     assert _consistent(priors) and tree(priors) != old

@@ -200,6 +200,12 @@ class Dataset(ABC):
         self.skipped = []
         names = self.list_frames()
         bar = tqdm(total=len(names), desc=f"{self.name} {self.split}", unit="frame", disable=not progress)
+        try:  # the bar is closed whatever happens, so that an error message is a line of its own
+            yield from self._frames(names, bar, verify_color, workers, method)
+        finally:
+            bar.close()
+
+    def _frames(self, names, bar, verify_color: bool, workers: int, method: str) -> "Iterator[Frame]":
         if workers > 1 and len(names) > _FRAME_CHUNK:
             from ..procpool import OrderedWorkers, WorkerError
 
@@ -223,7 +229,6 @@ class Dataset(ABC):
                 bar.update(1)
                 if fr is not None:
                     yield fr
-        bar.close()
 
     def _load_checked(self, name: str, verify_color: bool) -> Frame | None:
         """:meth:`_load` with every failure recorded in ``skipped`` (None then)."""

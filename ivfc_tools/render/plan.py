@@ -5,8 +5,9 @@ i // shard_size, so shard contents never depend on skips, workers or partitions.
 renders the shards j with j % K == I.
 
 State in OUT: ``.ivfc-render/params.json`` holds the run-invariant parameters (a run with other parameters is
-refused); ``.ivfc-render/<shard>.json`` is written for each finished shard (samples, sha256, skipped items) after
-the shard's rename, and a shard counts as finished only while its tar's sha256 matches it.
+refused, unless OUT holds no output yet: then it is a dead run's and replaced); ``.ivfc-render/<shard>.json`` is
+written for each finished shard (samples, sha256, skipped items) after the shard's rename, and a shard counts as
+finished only while its tar's sha256 matches it.
 """
 from __future__ import annotations
 

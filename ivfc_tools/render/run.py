@@ -6,7 +6,9 @@ results in item order and streams them into the shards, so the bytes are identic
 
 Files in OUT: ``<dataset>-<split>-%06d.tar`` complete shards (written under a temporary name, then renamed), the
 resume state under ``.ivfc-render/`` (plan.py), and ``manifest.json`` written last, atomically, once every shard
-of the split is finished (a partition run that is not the last writes ``manifest.part-I-of-K.json`` instead).
+of the split is finished (a partition run that is not the last writes ``manifest.part-I-of-K.json`` instead),
+and ``.lock`` while a run holds OUT (outlock). The manifest's ``failed`` says why a run fails for its skips
+(render.skips), else null.
 """
 from __future__ import annotations
 
