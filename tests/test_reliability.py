@@ -336,3 +336,20 @@ def test_leftovers_of_dead_runs_are_removed_only(tmp_path):
         d.mkdir()
     assert remove_dead_leftovers(tmp_path, "data.tmp-") == [dead]
     assert sorted(x.name for x in tmp_path.iterdir()) == sorted(x.name for x in (mine, live, other))
+
+
+def test_datasets_labels_unwritable_or_full_out(ds, tmp_path):
+    for p in (ds / "Real" / "train").rglob("*_label.pkl"):
+        p.unlink()
+    args = ["datasets", "labels", "--dataset", "real275", "--root", ds, "--split", "train", "--derive", "--out"]
+    with unwritable_dir(tmp_path) as ro:
+        fails_with_one_line([*args, ro], ro, "_label.pkl: cannot write")
+    with small_tmpfs(tmp_path / "full", size="8k") as full:
+        if full is None:
+            pytest.skip("cannot mount a tmpfs here")
+        fails_with_one_line([*args, full / "c"], full / "c", "_label.pkl: cannot write (No space left on device)")
+        written = sorted(full.rglob("*_label.pkl"))
+        assert written and not list(full.rglob("*.tmp"))   # the labels written so far are whole and kept
+        from ivfc_tools.datasets.io import read_pkl
+
+        assert all("class_ids" in read_pkl(p) for p in written)

@@ -177,16 +177,22 @@ def read_pkl(path):
 
 
 def write_pkl(path, obj) -> None:
-    """Pickle ``obj`` to ``path`` atomically (temp file in the same folder, then rename)."""
+    """Pickle ``obj`` to ``path`` atomically (temp file in the same folder, then rename); DatasetError naming
+    ``path`` if it cannot be written (read-only or full disk: no temporary file left)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise DatasetError(path, f"cannot write ({e.strerror or e})") from None
     try:
         with os.fdopen(fd, "wb") as f:
             pickle.dump(obj, f, protocol=4)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise DatasetError(path, f"cannot write ({e.strerror or e})") from None
         raise
 
 

@@ -361,22 +361,22 @@ def cache_labels(ds: NocsDataset, *, progress: bool = True, workers: int = 1) ->
     ds.skipped = []
     counts = dict.fromkeys(("written", "resumed", "has_label_pkl", "unlabelled", "failed"), 0)
     names = ds.list_frames()
-    bar = tqdm(total=len(names), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress)
     work = partial(_cache_one, ds)
-    if workers > 1:
-        import multiprocessing as mp
+    # (closed whatever happens, so that an error message is a line of its own)
+    with tqdm(total=len(names), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress) as bar:
+        if workers > 1:
+            import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(workers) as pool:
-            results = pool.imap(work, names, chunksize=8)
-            for outcome, skips in results:
+            with mp.get_context("spawn").Pool(workers) as pool:
+                results = pool.imap(work, names, chunksize=8)
+                for outcome, skips in results:
+                    counts[outcome] += 1
+                    ds.skipped.extend(skips)
+                    bar.update()
+        else:
+            for name in names:
+                outcome, skips = work(name)
                 counts[outcome] += 1
                 ds.skipped.extend(skips)
                 bar.update()
-    else:
-        for name in names:
-            outcome, skips = work(name)
-            counts[outcome] += 1
-            ds.skipped.extend(skips)
-            bar.update()
-    bar.close()
     return counts
