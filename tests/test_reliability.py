@@ -353,3 +353,25 @@ def test_datasets_labels_unwritable_or_full_out(ds, tmp_path):
         from ivfc_tools.datasets.io import read_pkl
 
         assert all("class_ids" in read_pkl(p) for p in written)
+
+
+def test_killed_data_loading_worker_is_one_line(base, tmp_path, monkeypatch):
+    import os
+    import signal
+
+    import torch
+
+    from ivfc_tools.train import data
+
+    shards = write_shards(tmp_path / "s", 16, per_shard=8, seed=4)
+    orig = data.ShardDataset.__iter__
+
+    def dying(self):
+        if torch.utils.data.get_worker_info() is not None:   # in a (forked) DataLoader worker
+            os.kill(os.getpid(), signal.SIGKILL)
+        yield from orig(self)
+
+    monkeypatch.setattr(data.ShardDataset, "__iter__", dying)
+    run = tmp_path / "run"
+    fails_with_one_line(["train", "--shards", ",".join(shards), "--out", run, "--iters", "2", "--batch-size", "2",
+                         "--workers", "2", "--quiet"], run, "a data-loading worker died")

@@ -247,6 +247,22 @@ def _write(path: Path, text: str) -> None:
         raise TrainError(f"{path}: cannot write ({e.strerror or one_line(e)})") from None
 
 
+def _batches(loader, run: Path):
+    """The loader's batches; a data-loading worker that died (killed, out of memory) is a one-line TrainError."""
+    it = iter(loader)
+    while True:
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        except RuntimeError as e:
+            if "DataLoader worker" not in str(e):
+                raise
+            raise TrainError(f"{run}: a data-loading worker died ({one_line(e)}); --resume continues from the "
+                             "last checkpoint") from None
+        yield batch
+
+
 def _check_saved_config(path: Path, saved: dict) -> None:
     """On --resume: ``config.json`` must describe the checkpoint's model and data (its ``model`` and
     ``mean_sizes`` equal the checkpoint's); TrainError if it is unreadable or differs."""
@@ -378,7 +394,7 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
             ds.set_epoch(epoch, skip_batches=in_epoch, batch_size=cfg.batch_size)
             loader = DataLoader(ds, batch_size=cfg.batch_size, num_workers=cfg.workers, collate_fn=collate,
                                 drop_last=True, pin_memory=device.type == "cuda")
-            for batch in loader:
+            for batch in _batches(loader, run):
                 batch = to_device(batch, device)
                 out = model(batch)
                 losses = compute_losses(out, batch, mcfg)
