@@ -375,3 +375,25 @@ def test_killed_data_loading_worker_is_one_line(base, tmp_path, monkeypatch):
     run = tmp_path / "run"
     fails_with_one_line(["train", "--shards", ",".join(shards), "--out", run, "--iters", "2", "--batch-size", "2",
                          "--workers", "2", "--quiet"], run, "a data-loading worker died")
+
+
+def test_resume_rerenders_a_shard_whose_state_is_junk(scenes, tmp_path):
+    root, frames = scenes
+    out = tmp_path / "o"
+    run_render(frames, _cfg(root, out))
+    good = tree(out)
+    state = out / ".ivfc-render" / "real275-test-000000.tar.json"
+    for junk in ("[]", "\xff", "{"):
+        state.write_text(junk, encoding="latin-1")
+        res = run_render(frames, _cfg(root, out, resume=True))
+        assert res.shards_rendered == ["real275-test-000000.tar"] and tree(out) == good
+
+
+def test_exr_with_a_junk_header_is_one_line(tmp_path):
+    from ivfc_tools.shards.exr import write_exr
+
+    ch = {c: np.zeros((4, 4), np.float32) for c in ("nocs.R", "mask.nocs")}
+    data = write_exr(None, ch, "{not json")
+    p = tmp_path / "x.exr"
+    p.write_bytes(data)
+    fails_with_one_line(["inspect", p], p, "is not JSON")

@@ -105,9 +105,9 @@ def finished(out: Path, name: str) -> dict | None:
         return None
     try:
         state = json.loads(st.read_text())
-    except ValueError:
+    except (ValueError, UnicodeDecodeError):
         return None
-    return state if state.get("sha256") == file_sha256(tar) else None
+    return state if isinstance(state, dict) and state.get("sha256") == file_sha256(tar) else None
 
 
 def new_state(cfg: RenderConfig, j: int, n_items: int) -> dict:

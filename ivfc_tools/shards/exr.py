@@ -226,5 +226,8 @@ def read_exr_meta(src: str | os.PathLike | bytes, label: str | None = None) -> t
         header = f.header()
     except Exception as e:
         raise ExrError(f"{label}: corrupt OpenEXR data ({type(e).__name__}: {e})") from None
-    meta = json.loads(header.get(cv.EXR_META_ATTR, "{}"))
+    try:
+        meta = json.loads(header.get(cv.EXR_META_ATTR, "{}"))
+    except (TypeError, ValueError) as e:
+        raise ExrError(f"{label}: header attribute {cv.EXR_META_ATTR!r} is not JSON ({e})") from None
     return header, meta
