@@ -63,12 +63,12 @@ def hold(out, shared: bool = False) -> Iterator[Path]:
     except OSError as e:
         raise _cannot(out, e) from None
     try:
-        if not shared:
-            try:
-                os.ftruncate(fd, 0)
+        try:  # (what is there is a dead holder's: no exclusive one can hold it now)
+            os.ftruncate(fd, 0)
+            if not shared:
                 os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
-            except OSError as e:
-                raise _cannot(path, e) from None
+        except OSError as e:
+            raise _cannot(path, e) from None
         yield out
     finally:
         try:  # the last holder removes the file (a shared one only if it can take it exclusively now)

@@ -11,8 +11,8 @@ import pytest
 from click.testing import CliRunner
 
 from helpers import datasets_fixtures as F
-from helpers.hostile import (edited_shard, fails_with_one_line, first_key, small_tmpfs, tar_members, tree,
-                             unwritable_dir, write_tar)
+from helpers.hostile import (edited_shard, fails_with_one_line, small_tmpfs, tar_members, tree, unwritable_dir,
+                             write_tar)
 from helpers.render_fixtures import make_scenes, write_priors
 from ivfc_tools import conventions as cv
 from ivfc_tools.cli import main
@@ -285,10 +285,6 @@ def test_preview_unwritable_or_full_out(base, tmp_path):
         assert not list(full.iterdir())   # no temporary file left
 
 
-def test_key_helper(base):
-    assert first_key(base[2]) == cv.sample_key("scene_1/0000", 0)
-
-
 # ------------------------------------------------------------------------------------------ train
 @pytest.fixture(scope="module")
 def trained(base, tmp_path_factory):
@@ -397,3 +393,11 @@ def test_exr_with_a_junk_header_is_one_line(tmp_path):
     p = tmp_path / "x.exr"
     p.write_bytes(data)
     fails_with_one_line(["inspect", p], p, "is not JSON")
+
+
+@pytest.mark.parametrize("name", ["no-K", "class-99", "nan-pose", "bad-rgb"])
+def test_eval_on_hostile_shards(name, trained, base, tmp_path):
+    shard = _hostile_shard(name, base[2], tmp_path)
+    _, why = HOSTILE_SHARDS[name]
+    fails_with_one_line(["eval", "--checkpoint", trained, "--shards", shard, "--out", tmp_path / "ev", "--quiet"],
+                        shard, why)

@@ -12,7 +12,6 @@ from pathlib import Path
 from click.testing import CliRunner
 
 from ivfc_tools.cli import main
-from ivfc_tools.shards.reader import iter_shard
 
 
 def tar_members(path) -> list[tuple[str, bytes]]:
@@ -35,10 +34,6 @@ def write_tar(path, members) -> Path:
 def edited_shard(src, dst, edit) -> Path:
     """A copy of shard ``src`` at ``dst`` whose member list went through ``edit(list) -> list``."""
     return write_tar(dst, edit(tar_members(src)))
-
-
-def first_key(path) -> str:
-    return next(iter_shard(path, suffixes=()))[0]
 
 
 def tree(root) -> dict:
