@@ -230,7 +230,7 @@ def _trim_log(path: Path, last_iter: int) -> None:
     if not path.exists():
         return
     keep = []
-    for n, ln in enumerate(path.read_text().splitlines(), 1):
+    for ln in path.read_text().splitlines():
         try:
             if ln.strip() and json.loads(ln)["iter"] <= last_iter:
                 keep.append(ln)
