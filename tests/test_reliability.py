@@ -401,3 +401,24 @@ def test_eval_on_hostile_shards(name, trained, base, tmp_path):
     _, why = HOSTILE_SHARDS[name]
     fails_with_one_line(["eval", "--checkpoint", trained, "--shards", shard, "--out", tmp_path / "ev", "--quiet"],
                         shard, why)
+
+
+def test_export_and_build_prior_on_a_full_disk(base, tmp_path):
+    from ivfc_tools.data import SPD_MEAN_POINTS
+
+    root, priors, _ = base
+    with small_tmpfs(tmp_path / "full", size="16k") as full:
+        if full is None:
+            pytest.skip("cannot mount a tmpfs here")
+        out = full / "gp"
+        fails_with_one_line(["export", "--dataset", "real275", "--root", root, "--split", "train", "--priors",
+                             priors, "--out", out], out, ".png: No space left on device")
+        assert list(out.rglob("*.png")) and not list(out.rglob("*.tmp"))   # whole PNGs only
+    with small_tmpfs(tmp_path / "full2", size="200k") as full:
+        old = full / "PRIORS"
+        old.mkdir()
+        (old / "keep.txt").write_text("the previous build")
+        fails_with_one_line(["build-prior", "--method", "import-spd", "--spd-file", SPD_MEAN_POINTS, "--categories",
+                             "bowl", "--out", old], old, "No space left on device", "left as it was")
+        assert sorted(p.name for p in full.iterdir()) == ["PRIORS"] and tree(old) == {Path("keep.txt"):
+                                                                                       b"the previous build"}

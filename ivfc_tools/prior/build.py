@@ -147,12 +147,18 @@ def build_priors(out, *args, **kwargs) -> dict:
     ``out`` that then replaces it as a whole (prior.publish): a build that fails or is killed leaves ``out`` as it
     was. Returns the manifest dict (also written)."""
     final = Path(out)
-    new = publish.stage(final)
     try:
-        manifest = _build_into(new, *args, **kwargs)
-        publish.swap_in(new, final)
-    finally:
-        publish.discard(new)
+        new = publish.stage(final)
+        try:
+            manifest = _build_into(new, *args, **kwargs)
+            publish.swap_in(new, final)
+        finally:
+            publish.discard(new)
+    except OSError as e:
+        if isinstance(e, IvfcError):
+            raise
+        where = e.filename or final  # (numpy and text writes report a full disk without a file name)
+        raise BuildError(f"{where}: cannot write ({e.strerror or e}); {final} left as it was") from None
     return manifest
 
 

@@ -168,7 +168,7 @@ def export(fmt, dataset, root, split, priors, cache_dir, mug_meta, out, maps, ba
         written, skipped = export_givepose(frames, root, w, out, wanted, ball_radius)
         w.close()
     except OSError as e:  # prior.store's PriorStoreError is one
-        raise click.ClickException(str(e)) from None
+        raise click.ClickException(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)) from None
     click.echo(f"{len(written)} PNGs under {out}; {len(skipped)} skipped")
     _report_skips(*_export_record(Path(out), frames, wanted, written, skipped, reader_skips, max_skip_fraction))
 

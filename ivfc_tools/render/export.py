@@ -16,6 +16,7 @@ import numpy as np
 from PIL import Image
 
 from .. import conventions as cv
+from ..fsutil import atomic_path
 from .maps import ball_coords
 
 MAP_DIRS = {"ivfc": "IVFC", "nocs": "NOCS", "ball": "Ball"}
@@ -42,10 +43,13 @@ def encode_givepose(coords: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def _save_png(path: Path, img: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    Image.fromarray(img).save(tmp, format="PNG", compress_level=1)
-    os.replace(tmp, path)
+    """Write atomically (no temporary file left if it fails); an OSError names ``path``."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            Image.fromarray(img).save(tmp, format="PNG", compress_level=1)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from None
 
 
 def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: float = 0.5, progress: bool = True):
@@ -55,7 +59,12 @@ def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: floa
 
     written, skipped = [], []
     n = sum(len(f.instances) for f in frames)
-    bar = tqdm(total=n, unit="inst", desc="export givepose", disable=not progress)
+    with tqdm(total=n, unit="inst", desc="export givepose", disable=not progress) as bar:
+        _export_frames(frames, root, worker, out, maps, ball_radius, bar, written, skipped)
+    return written, skipped
+
+
+def _export_frames(frames, root, worker, out, maps, ball_radius, bar, written: list, skipped: list) -> None:
     for f in frames:
         worker.backend.resize(f.width, f.height)
         for inst in f.instances:
@@ -74,5 +83,3 @@ def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: floa
                 p = export_png_path(out, f, root, inst.index, m)
                 _save_png(p, encode_givepose(coords, mask))
                 written.append(p)
-    bar.close()
-    return written, skipped
