@@ -422,3 +422,12 @@ def test_export_and_build_prior_on_a_full_disk(base, tmp_path):
                              "bowl", "--out", old], old, "No space left on device", "left as it was")
         assert sorted(p.name for p in full.iterdir()) == ["PRIORS"] and tree(old) == {Path("keep.txt"):
                                                                                        b"the previous build"}
+
+
+def test_resume_removes_a_checkpoint_write_cut_by_a_kill(trained, base, tmp_path):
+    run = shutil.copytree(trained, tmp_path / "run")
+    cut = run / ".checkpoint.pt.k1ll3d.tmp"
+    cut.write_bytes(b"PK\x03\x04 half a zip")
+    _ok(["train", "--shards", base[2], "--out", run, "--iters", "3", "--batch-size", "2", "--quiet", "--resume"])
+    assert not cut.exists() and sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "config.json",
+                                                                          "log.jsonl"]

@@ -334,6 +334,8 @@ def train(cfg: TrainConfig | None = None, progress: bool = True, resume: bool = 
         run.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise TrainError(f"{run}: cannot create ({e.strerror or one_line(e)})") from None
+    for tmp in run.glob(f".{CHECKPOINT}.*.tmp"):  # a checkpoint write cut by a kill (fsutil.atomic_path's name)
+        tmp.unlink(missing_ok=True)
     device = pick_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
