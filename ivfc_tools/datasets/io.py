@@ -179,10 +179,14 @@ def read_pkl(path):
 
 
 def write_pkl(path, obj) -> None:
-    """Pickle ``obj`` (protocol 4) to ``path`` atomically, creating its folder."""
+    """Pickle ``obj`` (protocol 4) to ``path`` atomically, creating its folder; DatasetError naming ``path`` if it
+    cannot be written (read-only or full disk: no temporary file left)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fsutil.write_pickle(path, obj, protocol=4)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fsutil.write_pickle(path, obj, protocol=4)
+    except OSError as e:
+        raise DatasetError(path, f"cannot write ({e.strerror or e})") from None
 
 
 def read_json(path) -> dict:

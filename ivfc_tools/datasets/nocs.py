@@ -337,7 +337,6 @@ def cache_labels(ds: NocsDataset, *, progress: bool = True, workers: int = 1) ->
     ds.skipped = []
     counts = dict.fromkeys(("written", "resumed", "has_label_pkl", "unlabelled", "failed"), 0)
     names = ds.list_frames()
-    bar = tqdm(total=len(names), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress)
     pool = None
     if workers > 1 and len(names) > 1:
         from ..procpool import OrderedWorkers
@@ -347,15 +346,16 @@ def cache_labels(ds: NocsDataset, *, progress: bool = True, workers: int = 1) ->
         results = (r for chunk in pool.imap(chunks) for r in chunk)
     else:
         results = (_cache_one(ds, name) for name in names)
-    try:
-        for outcome, skips in results:
-            counts[outcome] += 1
-            ds.skipped.extend(skips)
-            bar.update()
-    finally:
-        if pool is not None:
-            pool.close()
-    bar.close()
+    # (the bar is closed whatever happens, so that an error message is a line of its own)
+    with tqdm(total=len(names), desc=f"labels {ds.name} {ds.split}", unit="frame", disable=not progress) as bar:
+        try:
+            for outcome, skips in results:
+                counts[outcome] += 1
+                ds.skipped.extend(skips)
+                bar.update()
+        finally:
+            if pool is not None:
+                pool.close()
     return counts
 
 

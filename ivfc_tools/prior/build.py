@@ -10,7 +10,8 @@ Layout written under ``out``::
     spd_ae.pt                     (method spd-ae) autoencoder state_dict + category embeddings
     manifest.json                 method, parameters, input hashes, package versions, output hashes
 
-Each category folder is written under a temporary name and swapped in when complete; the manifest last.
+The whole tree is written beside ``out`` and swapped in when complete (prior.publish); inside it, each category
+folder is written under a temporary name and the manifest last.
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from ..extras import available, ensure
 from ..conventions import CATEGORIES
 from ..fsutil import atomic_path, file_sha256, package_versions, write_text
 from ..meshio import farthest_point_sampling, write_obj
-from . import chamfer, consensus, loading, report, topology
+from . import chamfer, consensus, loading, publish, report, topology
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
 MUG_FRAMES = ("nocs", "spd")
@@ -155,8 +156,33 @@ def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: di
     return rep
 
 
-def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
-                 spd_file=None, n_points: int = 1024, grid: float = 0.004, recon: str = "open3d",
+def build_priors(out, *args, **kwargs) -> dict:
+    """Build priors and consensus meshes (see :func:`_build_into` for the arguments) into a new tree beside
+    ``out`` that then replaces it as a whole (prior.publish): a build that fails or is killed leaves ``out`` as it
+    was. A build whose categories are written but fail the topology/fidelity check is published, then its
+    :class:`PriorCheckError` raised. Returns the manifest dict (also written)."""
+    final = Path(out)
+    try:
+        new = publish.stage(final)
+        try:
+            try:
+                manifest = _build_into(new, *args, **kwargs)
+            except PriorCheckError as e:
+                publish.swap_in(new, final)
+                raise PriorCheckError(str(e).replace(str(new), str(final)), e.manifest) from None
+            publish.swap_in(new, final)
+        finally:
+            publish.discard(new)
+    except OSError as e:
+        if isinstance(e, IvfcError):
+            raise
+        where = e.filename or final  # (numpy and text writes report a full disk without a file name)
+        raise BuildError(f"{where}: cannot write ({e.strerror or e}); {final} left as it was") from None
+    return manifest
+
+
+def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
+                spd_file=None, n_points: int = 1024, grid: float = 0.004, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
                  ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
                  ae_width: float = 1.0, allow_topology: bool = False, category_map=None) -> dict:

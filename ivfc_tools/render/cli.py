@@ -7,12 +7,28 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import (Command, Group, cache_dir_option, comma_list_option, emit_summary, note, output_options,
+from ..cliutil import (Command, Group, cache_dir_option, comma_list_option, emit_summary, output_options,
                        progress_enabled, resolve_workers, workers_option)
 from .backends import BACKENDS
+from .skips import DEFAULT_MAX_SKIP_FRACTION
 
 
 _BACKEND_HELP = "raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)"
+
+_max_skip_opt = click.option(
+    "--max-skip-fraction", type=click.FloatRange(0, 1), default=DEFAULT_MAX_SKIP_FRACTION, show_default=True,
+    help="fail (exit 1, after writing the record) if more of the input than this is broken")
+
+
+def _report_skips(record: dict, path) -> None:
+    """Skips by class on stderr (render.skips); ClickException if the record says the run failed."""
+    from .skips import summary_lines
+
+    for line in summary_lines(record["skipped"], record["reader_skipped"]):
+        click.echo(line, err=True)
+    if record.get("failed"):
+        raise click.ClickException(f"{path}: {record['failed']}")
+
 
 _dataset_opts = [
     click.option("--dataset", type=click.Choice(cv.DATASETS), required=True, help="Dataset layout of --root."),
@@ -100,11 +116,12 @@ _dataset_opts_optional = [
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="ray: one Ray task per shard (pip install 'ivfc[ray]'); OUT must be seen by every node.")
 @click.option("--ray-address", default=None, help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray).")
+@_max_skip_opt
 @output_options
 @click.pass_context
 def render(ctx, dataset, root, split, priors, cache_dir, derive, mug_meta, labels_in_mug_frame, out, backend,
            workers, map_size, rgb_size, pad, ball_radius, half, shard_size, num_shards, shard_index, resume,
-           plan_only, verify, executor, ray_address, quiet, as_json):
+           plan_only, verify, executor, ray_address, max_skip_fraction, quiet, as_json):
     """Render NOCS / IVFC / Ball maps of every instance of a split into EXR tar shards.
 
     ``ivfc render finalize OUT`` merges the partition manifests of a cluster render."""
@@ -124,16 +141,12 @@ def render(ctx, dataset, root, split, priors, cache_dir, derive, mug_meta, label
               backend=backend, workers=resolve_workers(workers), map_size=map_size, rgb_size=rgb_size, pad=pad,
               ball_radius=ball_radius, half=half, shard_size=shard_size, num_shards=num_shards,
               shard_index=shard_index, resume=resume, verify=verify, executor=executor,
-              progress=progress_enabled(quiet))
+              max_skip_fraction=max_skip_fraction, progress=progress_enabled(quiet))
     if plan_only:
         path, n = plan_split(dataset, root, split, priors, out, **kw)
         emit_summary({"plan": str(path), "instances": n}, f"plan of {n} instances -> {path}", as_json)
         return
     res = render_split(dataset, root, split, priors, out, ray_address=ray_address, **kw)
-    for sk in res.skipped:
-        note(f"skipped {sk['key']}: {sk['reason']}", quiet)
-    if res.shards_rendered and res.samples == 0:
-        raise click.ClickException(f"no instance could be rendered (first reason: {res.skipped[0]['reason']})")
     summary = {"samples": res.samples, "shards_rendered": res.shards_rendered, "shards_kept": res.shards_kept,
                "skipped": len(res.skipped), "seconds": round(res.seconds, 3),
                "instances_per_s": round(res.rate, 2), "manifest": res.manifest_path, "out": str(out)}
@@ -141,6 +154,7 @@ def render(ctx, dataset, root, split, priors, cache_dir, derive, mug_meta, label
                           f"({len(res.shards_kept)} kept) in {res.seconds:.1f} s = {res.rate:.1f} instances/s; "
                           f"{len(res.skipped)} skipped; "
                           f"{'manifest' if res.manifest_path else 'no manifest'}: {res.manifest_path}", as_json)
+    _report_skips(res.manifest, res.manifest_path)
 
 
 @render.command("finalize", cls=Command)
@@ -156,7 +170,8 @@ def finalize(out):
 @click.argument("path", type=click.Path(exists=True))
 @click.option("--json", "as_json", is_flag=True, help="machine-readable output")
 def inspect(path, as_json):
-    """Show header, channels, dtypes, value ranges, coverage and metadata of an EXR, a shard or a render folder."""
+    """Show header, channels, dtypes, value ranges, coverage and metadata of an EXR, a shard or a render folder;
+    exit 1 if anything is wrong (listed: broken or extra members, shards that differ from the manifest)."""
     from .inspect import format_report, inspect_path
 
     try:
@@ -164,6 +179,8 @@ def inspect(path, as_json):
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     click.echo(json.dumps(rep, indent=1, default=str) if as_json else format_report(rep))
+    if rep["problems"]:  # (all listed above)
+        raise click.ClickException(f"{rep['problems'][0]} ({len(rep['problems'])} problem(s) in {path})")
 
 
 @click.command("preview", cls=Command)
@@ -193,9 +210,10 @@ def preview(path, out, n):
 @click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True, help=_BACKEND_HELP)
 @click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True,
               help="Radius of the Ball map's sphere, NOCS units.")
+@_max_skip_opt
 @output_options
 def export(fmt, dataset, root, split, priors, cache_dir, derive, mug_meta, labels_in_mug_frame, out, maps, backend,
-           ball_radius, quiet, as_json):
+           ball_radius, max_skip_fraction, quiet, as_json):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
     from .export import export_givepose
     from .maps import MapParams
@@ -218,5 +236,27 @@ def export(fmt, dataset, root, split, priors, cache_dir, derive, mug_meta, label
                                   reader_skipped=reader_skips)
         w.close()
     except OSError as e:  # prior.store's PriorStoreError is one
-        raise click.ClickException(str(e)) from None
+        raise click.ClickException(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)) from None
     emit_summary({"pngs": len(written), "out": str(out)}, f"{len(written)} PNGs under {out}", as_json)
+    _report_skips(*_export_record(Path(out), frames, maps, written, [], reader_skips, max_skip_fraction))
+
+
+def _export_record(out: Path, frames, maps, written, skipped, reader_skips, max_fraction) -> tuple[dict, Path]:
+    """Write ``OUT/export.json`` (what was written, every skip, whether the run failed: render.skips) -> (record,
+    path)."""
+    from ..fsutil import write_json
+    from .skips import verdict
+
+    skipped = [{"key": k, "reason": r} for k, r in skipped]
+    reader = [{"path": sk.path, "reason": sk.reason, "kind": sk.kind} for sk in reader_skips]
+    planned = len(maps) * sum(len(f.instances) for f in frames)
+    record = {"format": "ivfc-export/1", "maps": list(maps), "pngs": len(written), "planned": planned,
+              "skipped": skipped, "reader_skipped": reader, "max_skip_fraction": max_fraction,
+              "failed": verdict(planned, len(written), skipped, reader, max_fraction)}
+    path = out / "export.json"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(path, record)
+    except OSError as e:
+        raise click.ClickException(f"{path}: cannot write ({e.strerror or e})") from None
+    return record, path

@@ -26,8 +26,8 @@ import numpy as np
 from PIL import Image
 
 from .. import conventions as cv
-from .. import fsutil
 from ..errors import IvfcError
+from ..fsutil import atomic_path
 from .maps import ball_coords
 
 MAP_DIRS = {"ivfc": "IVFC", "nocs": "NOCS", "ball": "Ball"}
@@ -85,9 +85,13 @@ def missing_labels(frames, reader_skipped=()) -> list[str]:
 
 
 def _save_png(path: Path, img: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with fsutil.atomic_path(path) as tmp:
-        Image.fromarray(img).save(tmp, format="PNG", compress_level=1)
+    """Write atomically (no temporary file left if it fails); an OSError names ``path``."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            Image.fromarray(img).save(tmp, format="PNG", compress_level=1)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from None
 
 
 def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: float = 0.5, progress: bool = True,
@@ -112,7 +116,12 @@ def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: floa
                           + "; ".join(missing[:5]) + more)
     written = []
     n = sum(len(f.instances) for f in frames)
-    bar = tqdm(total=n, unit="inst", desc="export givepose", disable=not progress)
+    with tqdm(total=n, unit="inst", desc="export givepose", disable=not progress) as bar:
+        _export_frames(frames, root, worker, out, maps, ball_radius, bar, written)
+    return written
+
+
+def _export_frames(frames, root, worker, out, maps, ball_radius, bar, written: list) -> None:
     for f in frames:
         worker.backend.resize(f.width, f.height)
         for inst in f.instances:
@@ -130,5 +139,3 @@ def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: floa
                 p = export_png_path(out, f, root, inst.index, m)
                 _save_png(p, encode_givepose(to_nocs_frame(coords, inst), mask))
                 written.append(p)
-    bar.close()
-    return written

@@ -17,6 +17,7 @@ from .. import conventions as cv
 from ..fsutil import package_versions
 from .config import RenderError
 from .plan import STATE_DIR, save_json
+from .skips import DEFAULT_MAX_SKIP_FRACTION, verdict
 
 VERSIONED = ("ivfc", "numpy", "OpenEXR", "pyrender", "pyrender2", "PyOpenGL", "open3d", "open3d-cpu", "trimesh",
              "Pillow", "webdataset", "deflate", "zlib-ng")
@@ -53,11 +54,16 @@ def check_compressors(out: Path, states) -> str | None:
     return comps[0] if comps else None
 
 
-def build(out: Path, inv: dict, states: list[dict], reader_skipped: list[dict], complete: bool) -> dict:
-    """The manifest dict of the given shard states (all shards when ``complete``, else a partition's)."""
+def build(out: Path, inv: dict, states: list[dict], reader_skipped: list[dict], complete: bool,
+          max_skip_fraction: float = DEFAULT_MAX_SKIP_FRACTION) -> dict:
+    """The manifest dict of the given shard states (all shards when ``complete``, else a partition's); its
+    ``failed`` says why the run fails for its skips (render.skips.verdict), else None."""
     shards = [{k: s.get(k) for k in SHARD_KEYS} for s in states]
     skipped = [sk for s in states for sk in s["skipped"]]
     comp = check_compressors(out, states)
+    planned = sum(s["items"][1] - s["items"][0] for s in states)
+    failed = (verdict(planned, sum(s["samples"] for s in shards), skipped, reader_skipped, max_skip_fraction)
+              if states or complete else None)  # (a partition without shards renders nothing, rightly)
     return {
         "format": "ivfc-render/1",
         "dataset": inv["dataset"], "split": inv["split"], "root": inv["root"],
@@ -72,6 +78,8 @@ def build(out: Path, inv: dict, states: list[dict], reader_skipped: list[dict], 
                    "skipped": len(skipped)},
         "skipped": skipped,
         "reader_skipped": reader_skipped,
+        "max_skip_fraction": max_skip_fraction,
+        "failed": failed,
         "complete": complete,
     }
 
@@ -80,31 +88,36 @@ def _all_states(out: Path, inv: dict, known: dict[int, dict]) -> list[dict | Non
     return [known[j] if j in known else recorded(out, shard_file(inv, j)) for j in range(n_shards(inv))]
 
 
-def _finalize(out: Path, inv: dict, states: list[dict], reader_skipped: list[dict]) -> Path:
+def _finalize(out: Path, inv: dict, states: list[dict], reader_skipped: list[dict],
+              max_skip_fraction: float = DEFAULT_MAX_SKIP_FRACTION) -> tuple[Path, dict]:
     path = out / "manifest.json"
-    save_json(path, build(out, inv, states, reader_skipped, True))
+    man = build(out, inv, states, reader_skipped, True, max_skip_fraction)
+    save_json(path, man)
     for part in out.glob(PART_GLOB):
         part.unlink(missing_ok=True)
-    return path
+    return path, man
 
 
 def write_manifest(out: Path, inv: dict, known: dict[int, dict], mine: list[int], reader_skipped: list[dict],
-                   partition: tuple[int, int]) -> Path:
+                   partition: tuple[int, int],
+                   max_skip_fraction: float = DEFAULT_MAX_SKIP_FRACTION) -> tuple[Path, dict]:
     """manifest.json if every shard is finished (parts removed), else this partition's part (see module doc).
 
-    known: states this run wrote or verified; others are taken as recorded. partition: (num_shards, index)."""
+    known: states this run wrote or verified; others are taken as recorded. partition: (num_shards, index).
+    Returns (path, the manifest dict written)."""
     states = _all_states(out, inv, known)
     if all(s is not None for s in states):
-        return _finalize(out, inv, states, reader_skipped)
+        return _finalize(out, inv, states, reader_skipped, max_skip_fraction)
     k, i = partition
-    man = build(out, inv, [states[j] for j in mine if states[j] is not None], reader_skipped, False)
+    man = build(out, inv, [states[j] for j in mine if states[j] is not None], reader_skipped, False,
+                max_skip_fraction)
     man["partition"] = {"num_shards": k, "shard_index": i}
     path = out / f"manifest.part-{i}-of-{k}.json"
     save_json(path, man)
     states = _all_states(out, inv, known)  # the others may have finished while this part was written
     if all(s is not None for s in states):
-        return _finalize(out, inv, states, reader_skipped)
-    return path
+        return _finalize(out, inv, states, reader_skipped, max_skip_fraction)
+    return path, man
 
 
 def finalize(out) -> Path:
@@ -132,4 +145,4 @@ def finalize(out) -> Path:
             reader_skipped = json.loads(parts[0].read_text())["reader_skipped"]
         except (OSError, ValueError, KeyError):
             reader_skipped = []
-    return _finalize(out, inv, states, reader_skipped)
+    return _finalize(out, inv, states, reader_skipped)[0]

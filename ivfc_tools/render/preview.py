@@ -17,13 +17,25 @@ from ..shards.reader import decode_members, iter_shard
 from ..shards.sample import SampleMeta
 
 
+SHOWN = (*(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]), *cv.MASK_CHANNELS)
+"""The channels a row shows."""
+
+
+def _checked(ch: dict, where: str) -> dict:
+    """``ch`` if it has every shown channel, else ValueError naming the sample."""
+    lacking = [c for c in SHOWN if c not in ch]
+    if lacking:
+        raise ValueError(f"{where}: lacks channel(s) {', '.join(lacking)}")
+    return ch
+
+
 def iter_samples(path, n: int):
     """Up to n (channels, SampleMeta | None, rgb | None) from an EXR (meta from its header), a shard or a render
     folder (shards in name order)."""
     path = Path(path)
     if path.is_file() and path.suffix != ".tar":
         ch, meta = read_exr(path)
-        yield ch, (SampleMeta.from_dict(meta, str(path)) if meta else None), None
+        yield _checked(ch, str(path)), (SampleMeta.from_dict(meta, str(path)) if meta else None), None
         return
     tars = sorted(path.glob("*.tar")) if path.is_dir() else [path]
     if not tars:
@@ -31,8 +43,9 @@ def iter_samples(path, n: int):
     k = 0
     for tar in tars:
         for key, members in iter_shard(tar):
-            smp = decode_members(members, f"{tar}: sample {key}")
-            yield smp.channels, smp.meta, smp.rgb
+            where = f"{tar}: sample {key}"
+            smp = decode_members(members, where)
+            yield _checked(smp.channels, f"{where}: {cv.MEMBER_MAPS}"), smp.meta, smp.rgb
             k += 1
             if k >= n:  # stop before the next sample is read
                 return
@@ -151,7 +164,10 @@ def contact_sheet(path, out, n: int = 16) -> int:
             draw.text((8, y + 8 + k * 22), text, font=bold if is_bold else label, fill=(0, 0, 0))
     _legend(draw, 8, height - _FOOT_H + 8, small, bold)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out) as tmp:
-        sheet.save(tmp, format="PNG")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(out) as tmp:
+            sheet.save(tmp, format="PNG")
+    except OSError as e:
+        raise ValueError(f"{out}: cannot write ({e.strerror or e})") from None
     return len(rows)

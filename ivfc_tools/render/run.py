@@ -7,7 +7,8 @@ results in item order and streams them into the shards, so the bytes are identic
 Files in OUT: ``<dataset>-<split>-%06d.tar`` complete shards (written under a temporary name, then renamed), the
 resume state under ``.ivfc-render/`` (plan.py), and ``manifest.json`` written last, atomically, once every shard
 of the split is finished (a partition run that is not the last writes ``manifest.part-I-of-K.json`` instead;
-manifest.py merges them from the shards' recorded states).
+manifest.py merges them from the shards' recorded states), and ``.lock`` while a run holds OUT (outlock). The
+manifest's ``failed`` says why a run fails for its skips (render.skips), else null.
 """
 from __future__ import annotations
 
@@ -18,7 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..outlock import LockError, hold
 from ..prior.store import PriorStoreError, load_consensus, priors_hash
+from ..prior.verify import verify_consensus
 from ..procpool import WorkerError
 from ..shards.splitting import SplittingWriter
 from ..shards import ShardError
@@ -39,6 +42,8 @@ class RenderResult:
     skipped: list[dict]
     seconds: float
     """wall seconds from the start of rendering (after planning and loading the priors) to the last shard's close"""
+    manifest: dict | None = None
+    """what was written to ``manifest_path``; its ``failed`` says why the run fails (skips.verdict), else None"""
 
     @property
     def rate(self) -> float:
@@ -52,9 +57,21 @@ def run_render(frames, cfg: RenderConfig, clock=NO_CLOCK, plan: dict | None = No
     clock: a timing.StageClock to book the stages on (bench/render_bench.py); by default nothing is timed.
     plan: a render plan (planfile.py): ``frames`` then need only hold the frames of this partition's shards.
     executor: callable(out, cfg, items, plan, consensus) -> states of the rendered shards (ray_executor.py);
-    by default this process and its worker processes render."""
+    by default this process and its worker processes render. OUT is locked for the run (outlock: a partition
+    shares it with the other partitions)."""
     clock.begin()
     cfg.check()
+    try:
+        with hold(cfg.out, shared=cfg.num_shards > 1):
+            return _run_render(frames, cfg, clock, plan, executor)
+    except LockError as e:
+        raise RenderError(str(e)) from None
+    except MemoryError:  # e.g. a huge --map-size: the buffers do not fit
+        raise RenderError(f"{cfg.out}: out of memory with --map-size {cfg.params.map_size} --rgb-size "
+                          f"{cfg.params.rgb_size} (nothing complete lost)") from None
+
+
+def _run_render(frames, cfg: RenderConfig, clock, plan: dict | None, executor) -> RenderResult:
     prestart(cfg.backend, cfg.workers)
     if plan is None:
         items = plan_items(frames)
@@ -83,10 +100,10 @@ def run_render(frames, cfg: RenderConfig, clock=NO_CLOCK, plan: dict | None = No
     seconds = time.perf_counter() - t_start
     known = {**shard_plan.kept, **{s["shard"]: s for s in rendered}}
     reader_skipped = plan["reader_skipped"] if plan is not None else skips_json(cfg.reader_skipped)
-    manifest_path = write_manifest(out, inv, known, shard_plan.mine, reader_skipped,
-                                   (cfg.num_shards, cfg.shard_index))
+    manifest_path, manifest = write_manifest(out, inv, known, shard_plan.mine, reader_skipped,
+                                             (cfg.num_shards, cfg.shard_index), cfg.max_skip_fraction)
     return RenderResult(manifest_path, [s["name"] for s in rendered], [shard_name(cfg, j) for j in shard_plan.kept],
-                        n_samples, [sk for s in rendered for sk in s["skipped"]], seconds)
+                        n_samples, [sk for s in rendered for sk in s["skipped"]], seconds, manifest)
 
 
 def write_render_plan(frames, cfg: RenderConfig) -> Path:
@@ -120,6 +137,7 @@ def _load_priors(priors: Path, categories: list[str]) -> tuple[dict, str]:
     to every worker; fails early and clearly (nothing renders without a prior)."""
     try:
         meshes = {c: load_consensus(priors, c) for c in categories}
+        verify_consensus(priors, categories)
         phash = priors_hash(priors, categories)
     except (PriorStoreError, OSError, ValueError) as e:
         raise RenderError(str(e)) from None

@@ -14,6 +14,7 @@ from .maps import MapParams
 from .preflight import check_priors_dir, require_instances
 from .planfile import frames_of, read_plan
 from .run import RenderResult, run_render, write_render_plan
+from .skips import DEFAULT_MAX_SKIP_FRACTION
 from .worker import prestart
 
 
@@ -38,7 +39,7 @@ def read_split(dataset: str, root, split: str, out, *, cache_dir=None, derive: b
 
 def _prepare(dataset, root, split, priors, out, plan, *, cache_dir, derive, mug_meta, labels_in_mug_frame, backend,
              workers, map_size, rgb_size, pad, ball_radius, half, shard_size, num_shards, shard_index, resume,
-             verify, executor, progress):
+             verify, executor, max_skip_fraction, progress):
     """(frames, RenderConfig): the priors checked, then the split read (only this partition's frames if ``plan``)."""
     check_priors_dir(priors)
     names = None
@@ -55,13 +56,14 @@ def _prepare(dataset, root, split, priors, out, plan, *, cache_dir, derive, mug_
                        backend=backend, workers=workers,
                        params=MapParams(map_size, rgb_size, pad, ball_radius, half), shard_size=shard_size,
                        num_shards=num_shards, shard_index=shard_index, resume=resume, reader_skipped=reader_skips,
-                       progress=progress)
+                       max_skip_fraction=max_skip_fraction, progress=progress)
     return frames, cfg
 
 
 _DEFAULTS = dict(cache_dir=None, derive=False, mug_meta=None, labels_in_mug_frame=False, backend="raycast",
                  workers=1, map_size=128, rgb_size=576, pad=2.5, ball_radius=0.5, half=False, shard_size=1000,
-                 num_shards=1, shard_index=0, resume=False, verify=False, executor="local", progress=False)
+                 num_shards=1, shard_index=0, resume=False, verify=False, executor="local",
+                 max_skip_fraction=DEFAULT_MAX_SKIP_FRACTION, progress=False)
 
 
 def render_split(dataset: str, root, split: str, priors, out, *, ray_address=None, **options) -> RenderResult:

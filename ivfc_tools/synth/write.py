@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from ..errors import IvfcError
+from ..fsutil import remove_dead_leftovers
 from .layouts import LAYOUTS, SCALES
 
 
@@ -41,8 +42,10 @@ def write_synth(out, scale: str = "small", seed: int = 0, layouts=LAYOUTS, overw
         raise SynthError(f"--scale: unknown scale {scale!r}; expected one of {', '.join(SCALES)}")
     out = Path(out).absolute()
     _check_out(out, overwrite)
-    try:
-        tmp = Path(tempfile.mkdtemp(prefix=out.name + ".tmp-", dir=out.parent))
+    try:  # (trees of killed runs, named with their pid, are removed first)
+        for tag in ("tmp", "old"):
+            remove_dead_leftovers(out.parent, f"{out.name}.{tag}-")
+        tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-{os.getpid()}-", dir=out.parent))
     except OSError as e:
         raise SynthError(f"{out}: cannot create a directory beside it ({e.strerror})") from None
     t0 = time.time()
@@ -57,7 +60,7 @@ def write_synth(out, scale: str = "small", seed: int = 0, layouts=LAYOUTS, overw
         write_detections(tmp, layouts, seed)
         old = None
         if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=out.name + ".old-", dir=out.parent))
+            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-{os.getpid()}-", dir=out.parent))
             os.rename(out, old / "d")
         os.rename(tmp, out)
         if old is not None:

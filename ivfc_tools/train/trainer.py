@@ -26,9 +26,9 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from .. import fsutil
 from . import distributed
 from ..errors import IvfcError, one_line
+from ..fsutil import atomic_path, write_text
 from ..safeload import UnsafePickleError
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
 from .sampling import parse_sources
@@ -134,8 +134,10 @@ def build_model(mcfg: ModelConfig, seed: int, pretrained: str | None = None) -> 
         from .backbones import load_pretrained
         try:
             load_pretrained(model, pretrained)
-        except (OSError, RuntimeError) as e:
-            raise TrainError(f"{pretrained}: cannot load pretrained weights ({e})") from None
+        except Exception as e:  # missing, garbage, refused by weights_only, shapes that disagree
+            raise TrainError(f"{pretrained}: cannot load pretrained weights ({type(e).__name__}: "
+                             f"{_weights_only_reason(e) if isinstance(e, pickle.UnpicklingError) else one_line(e)})"
+                             ) from None
     return model
 
 
@@ -171,16 +173,68 @@ def _set_rng_state(st: dict) -> None:
 
 
 def save_atomic(obj, path: Path) -> None:
-    with fsutil.atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    """``torch.save`` through a unique temporary file (removed on failure: a full disk leaves no ``.tmp``);
+    TrainError naming ``path`` if it cannot be written."""
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(obj, tmp)
+    except OSError as e:
+        raise TrainError(f"{path}: cannot write ({e.strerror or one_line(e)})") from None
+    except RuntimeError as e:  # torch's zip writer reports a full disk as RuntimeError
+        raise TrainError(f"{path}: cannot write ({one_line(e)})") from None
 
 
 def _trim_log(path: Path, last_iter: int) -> None:
     """Drop log lines past the checkpoint (written after it by a run that then died)."""
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["iter"] <= last_iter]
-    fsutil.write_text(path, "".join(ln + "\n" for ln in keep))
+    keep = []
+    for ln in path.read_text().splitlines():
+        try:
+            if ln.strip() and json.loads(ln)["iter"] <= last_iter:
+                keep.append(ln)
+        except (ValueError, KeyError, TypeError):  # a line cut by a kill is past the checkpoint: dropped
+            pass
+    _write(path, "".join(ln + "\n" for ln in keep))
+
+
+def _write(path: Path, text: str) -> None:
+    """fsutil.write_text; TrainError naming ``path`` if it cannot be written."""
+    try:
+        write_text(path, text)
+    except OSError as e:
+        raise TrainError(f"{path}: cannot write ({e.strerror or one_line(e)})") from None
+
+
+def _batches(loader, run: Path):
+    """The loader's batches; a data-loading worker that died (killed, out of memory) is a one-line TrainError."""
+    it = iter(loader)
+    while True:
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        except RuntimeError as e:
+            if "DataLoader worker" not in str(e):
+                raise
+            raise TrainError(f"{run}: a data-loading worker died ({one_line(e)}); --resume continues from the "
+                             "last checkpoint") from None
+        yield batch
+
+
+def _check_saved_config(path: Path, saved: dict) -> None:
+    """On --resume: ``config.json`` must describe the checkpoint's model and data (its ``model`` and
+    ``mean_sizes`` equal the checkpoint's); TrainError if it is unreadable or differs."""
+    try:
+        on_disk = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise TrainError(f"{path}: missing (the run's config); cannot resume") from None
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise TrainError(f"{path}: unreadable run config ({type(e).__name__}: {one_line(e)}); cannot resume") from None
+    want = json.loads(json.dumps(saved))
+    if not isinstance(on_disk, dict) or any(on_disk.get(k) != want.get(k) for k in ("model", "mean_sizes")):
+        raise TrainError(f"{path}: differs from the config in {path.with_name(CHECKPOINT)} (edited or corrupt); "
+                         "cannot resume")
 
 
 def _unsafe_globals(path) -> list[str]:
@@ -275,7 +329,12 @@ def _train(cfg: TrainConfig, d: distributed.Dist, stop: StopRequest, progress: b
         raise TrainError(f"{run}: already holds a checkpoint; pass --resume to continue it or choose another --out")
     if cfg.batch_size % d.world:
         raise TrainError(f"--batch-size {cfg.batch_size} (the global batch) is not a multiple of the {d.world} ranks")
-    run.mkdir(parents=True, exist_ok=True)
+    try:
+        run.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TrainError(f"{run}: cannot create ({e.strerror or one_line(e)})") from None
+    for tmp in run.glob(f".{CHECKPOINT}.*.tmp"):  # a checkpoint write cut by a kill (fsutil.atomic_path's name)
+        tmp.unlink(missing_ok=True)
     device = d.device
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
@@ -283,6 +342,7 @@ def _train(cfg: TrainConfig, d: distributed.Dist, stop: StopRequest, progress: b
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
         saved = ckpt["config"]
+        _check_saved_config(run / CONFIG, saved)
         for k in ("batch_size", "seed", "preset", "variant", "oracle", "mix", "per_image", "epoch_samples"):
             if saved["train"].get(k) != getattr(cfg, k):
                 raise TrainError(f"{ckpt_path}: was trained with {k}={saved['train'].get(k)!r}, "
@@ -324,7 +384,7 @@ def _train(cfg: TrainConfig, d: distributed.Dist, stop: StopRequest, progress: b
             _trim_log(run / LOG, it)
     elif d.main:
         (run / LOG).unlink(missing_ok=True)
-        fsutil.write_text(run / CONFIG, json.dumps(config, indent=1) + "\n")
+        _write(run / CONFIG, json.dumps(config, indent=1) + "\n")
 
     def checkpoint():
         states = d.gather(_rng_state())   # a collective: every rank checkpoints at the same iterations
@@ -345,13 +405,16 @@ def _train(cfg: TrainConfig, d: distributed.Dist, stop: StopRequest, progress: b
         while it < total and it != stop_at and not stopped:
             ds.set_epoch(epoch, skip_batches=in_epoch, batch_size=cfg.batch_size)
             loader = _loader(ds, cfg, d, epoch)
-            for batch in loader:
+            for batch in _batches(loader, run):
                 batch = to_device(batch, device)
                 with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
                     out = net(batch)
                 if amp_dtype is not None:   # losses in float32
                     out = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in out.items()}
                 losses = compute_losses(out, batch, mcfg)
+                if not torch.isfinite(losses["total"]):
+                    raise TrainError(f"{cfg.shards[0]}: loss {float(losses['total'])} at iteration {it + 1} "
+                                     f"(epoch {epoch}, batch {in_epoch}); the last checkpoint is kept")
                 opt.zero_grad()
                 scaler.scale(losses["total"]).backward()
                 if cfg.clip:
