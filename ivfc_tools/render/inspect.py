@@ -17,7 +17,7 @@ from .. import conventions as cv
 from ..fsutil import file_sha256
 from ..shards import ShardError
 from ..shards.exr import ExrError, read_exr, read_exr_meta
-from ..shards.reader import MEMBERS, decode_members, iter_shard
+from ..shards.reader import MEMBERS, OPTIONAL_MEMBERS, decode_members, iter_shard
 from ..shards.sample import SampleMeta
 
 CHANNELS = (*(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]), *cv.MASK_CHANNELS, cv.DEPTH_CHANNEL)
@@ -53,7 +53,7 @@ def inspect_exr_bytes(data: bytes, label: str) -> dict:
 def _sample_problem(path: Path, key: str, members: dict) -> str | None:
     """Why a tar's run of members is not a sample (None if it has exactly a sample's three members)."""
     missing = [m for m in MEMBERS if m not in members]
-    extra = sorted(m for m in members if m not in MEMBERS)
+    extra = sorted(m for m in members if m not in MEMBERS + OPTIONAL_MEMBERS)
     if missing or extra:
         what = [f"missing {', '.join(missing)}"] * bool(missing) + [f"unexpected {', '.join(extra)}"] * bool(extra)
         return f"{path}: sample {key}: {'; '.join(what)} member(s)"

@@ -21,6 +21,9 @@ from .exr import ExrError, read_exr
 from .sample import Sample, SampleMeta
 
 MEMBERS = (cv.MEMBER_JSON, cv.MEMBER_MAPS, cv.MEMBER_RGB)
+"""The members every sample has."""
+OPTIONAL_MEMBERS = (cv.MEMBER_POINTS,)
+"""Members a sample may have (the instance model's surface points, written by ivfc render since they exist)."""
 """Member suffixes of every sample."""
 
 
