@@ -7,7 +7,7 @@ import trimesh
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.render.backends import make_backend
-from ivfc_tools.render.crop import crop_bilinear, crop_bilinear_reference, crop_box, crop_nearest
+from ivfc_tools.crop import crop_bilinear, crop_bilinear_reference, crop_box, crop_nearest
 from ivfc_tools.datasets.io import read_color, read_mask
 from ivfc_tools.shards.exr import read_exr
 from helpers.render_fixtures import fixture_consensus, fixture_models, make_scenes

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import conventions as cv
-from .crop import CropBox, crop_bilinear, crop_box, crop_nearest
+from ..crop import CropBox, crop_bilinear, crop_box, crop_nearest
 from ..datasets.base import Frame, Instance
 from ..shards.sample import CropMeta, Sample, SampleMeta
 from .rays import PosedRays

@@ -35,7 +35,7 @@ class _ShardItems:
 
 def _render_shard(out: str, cfg: RenderConfig, j: int, items: _ShardItems, consensus_key: str, consensus: dict):
     """Ray task: render shard ``j`` into OUT -> its state (sha256, samples, skipped, compressor, bytes)."""
-    from .crop import single_threaded
+    from ..crop import single_threaded
     from .run import _render_shards
     from .timing import NO_CLOCK
     from .worker import Worker

@@ -17,7 +17,7 @@ from ..prior.store import load_consensus
 from ..procpool import OrderedWorkers
 from ..shards.writer import encode_sample
 from .backends import make_backend
-from .crop import single_threaded
+from ..crop import single_threaded
 from .maps import MapParams, model_surface_points, render_instance
 from .timing import NO_CLOCK, StageClock
 

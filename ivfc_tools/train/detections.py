@@ -14,7 +14,7 @@ mask, its tight box and score 1, which :func:`mask_detections` builds (a ``--det
 ``results_test_<frame path, '/' -> '_'>.pkl`` files may be given instead).
 
 Crop (as the reference at test time): centre = box centre, side = 1.5 max(w, h) clipped to max(H, W), nearest
-resampling of the RGB to the network's input size (continuous pixel convention of ``render/crop.py``).
+resampling of the RGB to the network's input size (continuous pixel convention of ``ivfc_tools/crop.py``).
 A detection whose class has no mean size in the checkpoint (no IVFC prior was trained for it), an empty mask or a
 degenerate box (w or h <= 0, or no overlap with the image) is skipped and counted, never fatal.
 
@@ -31,7 +31,7 @@ import torch
 
 from .. import conventions as cv
 from ..errors import IvfcError
-from ..render.crop import CropBox, crop_box, crop_nearest
+from ..crop import CropBox, crop_box, crop_nearest
 from .data import BBOX_PAD, IMAGENET_MEAN, IMAGENET_STD
 from .results import load_pickle
 
