@@ -77,7 +77,7 @@ def test_synth_writes_detections_where_givepose_looks(synth_data):
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("detrun")
     train = write_shards(root / "train", 4, per_shard=4, seed=11, split="train")
-    return T.train(T.TrainConfig(shards=train, out=str(root / "run"), preset="cpu-small", batch_size=4,
+    return T.train(T.TrainConfig(shards=train, out=str(root / "run"), preset="cpu-small", batch_size=4, per_image=False,
                                  workers=0, iters=1, log_every=1, warmup=1,
                                  model_overrides=dict(pose_channels=16, pose_fc=(64, 32))), progress=False)
 
