@@ -1,5 +1,15 @@
-"""Maps are exact: every covered pixel lies on its surface and on its pixel's ray, for both backends."""
+"""Maps are exact: every covered pixel lies on its surface and on its pixel's ray, for every backend here.
+
+Precision asserted (96² maps, the test scenes; README "ivfc render"): raycast ≤ 7e-8 NOCS units from the surface,
+GL (egl and osmesa) ≤ 2e-5 on meshes (24-bit depth buffer), the analytic Ball map ≤ 7e-8 on every backend, every
+backend ≤ 8e-6 px off the pixel centre and depth = the NOCS point's camera z to float32 rounding (1e-7 m).
+"""
+import ctypes.util
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,12 +26,17 @@ from ivfc_tools.shards.sample import SampleMeta
 from ivfc_tools.shards.writer import encode_sample
 
 PARAMS = MapParams(map_size=96, rgb_size=128)
+SCENES = dict(n_frames=3, per_frame=3, seed=3, width=640, height=480)
+# claimed precision (README), with a small margin over the measured maxima (raycast 6.2e-8 NOCS, 6.9e-6 px;
+# egl/osmesa 1.6e-5 NOCS; Ball 2.3e-8 NOCS; depth 3.2e-8 m)
+SURFACE_TOL = {"raycast": 7e-8, "egl": 2e-5, "osmesa": 2e-5}
+BALL_TOL, PX_TOL, DEPTH_TOL = 7e-8, 8e-6, 1e-7
 
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("maps")
-    return make_scenes(root, n_frames=3, per_frame=3, seed=3, width=640, height=480)
+    return make_scenes(root, **SCENES)
 
 
 def _render_all(backend_name, frames, params=PARAMS):
@@ -40,9 +55,33 @@ def _render_all(backend_name, frames, params=PARAMS):
     return out
 
 
+def _platform_here() -> str:
+    from ivfc_tools.gl.context import choose_platform
+
+    return choose_platform()
+
+
+def _render_in_subprocess(platform, root, out):
+    """The scenes rendered by a GL platform in a fresh process (one GL platform per process); EXRs in ``out``."""
+    code = ("import sys\nfrom pathlib import Path\n"
+            "from helpers.render_fixtures import make_scenes\nfrom test_render_maps import SCENES, _render_all\n"
+            "from ivfc_tools.shards.writer import encode_sample\nfrom ivfc_tools import conventions as cv\n"
+            f"frames = make_scenes({str(root)!r}, **SCENES)\n"
+            f"for i, (_, _, smp) in enumerate(_render_all({platform!r}, frames)):\n"
+            f"    Path({str(out)!r}, f'{{i}}.exr').write_bytes(encode_sample(smp, False)[cv.MEMBER_MAPS])\n")
+    here = Path(__file__).resolve().parent
+    env = dict(os.environ, IVFC_GL=platform, PYOPENGL_PLATFORM=platform,
+               PYTHONPATH=os.pathsep.join([str(here), str(here.parent), os.environ.get("PYTHONPATH", "")]))
+    out.mkdir(parents=True)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return [read_exr((out / f"{i}.exr").read_bytes()) for i in range(len(list(out.glob("*.exr"))))]
+
+
 @pytest.fixture(scope="module")
 def egl_samples(scenes):
-    return _render_all("egl", scenes)
+    """The scenes through this process's GL platform (egl where EGL initializes: the other tests' GL samples)."""
+    return _render_all(_platform_here(), scenes)
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +93,13 @@ def _coords(ch, m):
     return np.stack([ch[c] for c in cv.COORD_CHANNELS[m]], -1)
 
 
-def _check_on_surface_and_ray(ch, meta, inst, tol):
+def _check_on_surface_and_ray(ch, meta, f, inst, surf_tol, ball_tol, px_tol, depth_tol):
+    """Every covered pixel: on its surface (NOCS distance), on its pixel ray through the *frame* camera f.K and
+    the crop box (independent of the stored K_map), and through K_map; depth = the point's camera z."""
     Km = meta.crop.K_map
     s, R, t = inst.s, inst.R, inst.t
+    x0, y0, x1, _ = meta.crop.box_xyxy
+    per_px = (x1 - x0) / PARAMS.map_size if meta.crop.map_size == PARAMS.map_size else None
     surfaces = {"nocs": fixture_models()[inst.model], "ivfc": fixture_consensus()[inst.category], "ball": None}
     for m, mesh in surfaces.items():
         mask = ch[f"mask.{m}"] > 0.5
@@ -67,24 +110,49 @@ def _check_on_surface_and_ray(ch, meta, inst, tol):
             dist = np.abs(np.linalg.norm(p, axis=1) - PARAMS.ball_radius)
         else:
             _, dist, _ = trimesh.proximity.closest_point(mesh, p)
-        assert dist.max() < tol, (m, dist.max())
+        assert dist.max() < (ball_tol if mesh is None else surf_tol), (m, meta.key, dist.max())
         X = cv.to_camera(p, s, R, t)
-        uv = cv.project(X, Km)
         vs, us = np.nonzero(mask)
-        # on the pixel's ray: tol NOCS units at distance z is tol*s/z*f pixels
-        px_tol = 1e-3 + tol * s / X[:, 2].min() * Km[0, 0]
-        assert np.abs(uv - np.stack([us + 0.5, vs + 0.5], 1)).max() < px_tol, m
+        centres = np.stack([us + 0.5, vs + 0.5], 1)
+        err = np.abs(cv.project(X, Km) - centres).max()
+        assert err < px_tol, (m, meta.key, err)
+        # the same pixel centre in the source image: x = x0 + (j + 0.5) * side / map_size (crop.py's definition)
+        uv_src = cv.project(X, np.asarray(f.K, np.float64))
+        err_src = np.abs(uv_src - (np.array([x0, y0]) + centres * per_px)).max() / per_px
+        assert err_src < px_tol, (m, meta.key, err_src)
         if m == "nocs":
-            assert np.abs(X[:, 2] - ch[cv.DEPTH_CHANNEL][mask]).max() < 1e-5 + 2 * tol * s * (tol > 1e-4)
+            assert np.abs(X[:, 2] - ch[cv.DEPTH_CHANNEL][mask]).max() < depth_tol
             assert np.all(ch[cv.DEPTH_CHANNEL][~mask] == 0)
 
 
-@pytest.mark.parametrize("which", ["egl", "raycast"])
-def test_every_covered_pixel_is_on_its_surface_and_ray(which, egl_samples, ray_samples):
-    samples = egl_samples if which == "egl" else ray_samples
+def _check_all(samples, backend):
     assert len(samples) >= 6
     for f, inst, smp in samples:
-        _check_on_surface_and_ray(smp.channels, smp.meta, inst, 1e-4)
+        _check_on_surface_and_ray(smp.channels, smp.meta, f, inst, SURFACE_TOL[backend], BALL_TOL, PX_TOL,
+                                  DEPTH_TOL)
+
+
+def test_raycast_maps_at_claimed_precision(ray_samples):
+    _check_all(ray_samples, "raycast")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("platform", ["egl", "osmesa"])
+def test_gl_maps_at_claimed_precision(platform, scenes, egl_samples, ray_samples, tmp_path):
+    """Each GL platform this machine has (EGL, OSMesa), the one not in use here rendered in a subprocess."""
+    if platform == _platform_here():
+        samples = egl_samples
+    else:
+        if platform == "osmesa" and ctypes.util.find_library("OSMesa") is None:
+            pytest.skip("no libOSMesa on this machine")
+        if platform == "egl" and ctypes.util.find_library("EGL") is None:
+            pytest.skip("no libEGL on this machine")
+        root = Path(scenes[0].color_path).parents[1]
+        decoded = _render_in_subprocess(platform, root, tmp_path / platform)
+        samples = [(f, inst, type(smp)(SampleMeta.from_dict(meta), ch, smp.rgb))
+                   for (f, inst, smp), (ch, meta) in zip(ray_samples, decoded)]
+        assert len(samples) == len(ray_samples)
+    _check_all(samples, platform)
 
 
 def test_half_precision_within_1e3(egl_samples):
@@ -92,7 +160,9 @@ def test_half_precision_within_1e3(egl_samples):
         members = encode_sample(smp, half=True)
         ch, meta = read_exr(members[cv.MEMBER_MAPS])
         assert meta == json.loads(members[cv.MEMBER_JSON])  # the JSON member, also in the EXR header
-        _check_on_surface_and_ray(ch, SampleMeta.from_dict(meta), inst, 1e-3)
+        inst_z = cv.to_camera(np.zeros((1, 3)), inst.s, inst.R, inst.t)[0, 2]
+        px = 2e-3 * inst.s / inst_z * SampleMeta.from_dict(meta).crop.K_map[0, 0]  # float16: ~5e-4 of 0.5
+        _check_on_surface_and_ray(ch, SampleMeta.from_dict(meta), f, inst, 1e-3, 1e-3, px, 2e-3 * inst.s)
 
 
 def test_visible_mask_is_inside_amodal_nocs_mask(egl_samples):
