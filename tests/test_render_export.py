@@ -4,27 +4,15 @@ import copy
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from ivfc_tools.datasets.base import Skip
 from ivfc_tools.datasets.labels import apply_mug_meta
 from ivfc_tools.render.export import ExportError, export_givepose, export_png_path, missing_labels
 from ivfc_tools.render.maps import MapParams
 from ivfc_tools.render.worker import Worker
-from ivfc_tools.render.raycast import RaycastBackend
 from helpers.render_fixtures import fixture_consensus, make_scenes
 
 SHIFT, SCALE = np.array([0.06, -0.02, 0.01]), 0.85        # an SPD mug_meta entry [T0, s0]
-
-
-def official_decode(png: np.ndarray, T0, s0):
-    """GIVEPose datasets/load_data_nocs.py, IVFC branch, re-stated: RGB / 255, background where R == 0,
-    z -> 1 - z, minus 0.5, then for a mug c' = s0 (c + T0)."""
-    c = png.astype(np.float32) / 255
-    fg = c[..., 0] != 0
-    c[..., 2] = 1 - c[..., 2]
-    c = c - 0.5
-    return s0 * (c + np.asarray(T0, np.float32)), fg
 
 
 @pytest.fixture(scope="module")
@@ -46,28 +34,41 @@ def mug_scene(tmp_path_factory):
     return root, frames, spd
 
 
+def test_coord_png_channels_pinned_by_a_hand_made_pixel(tmp_path):
+    """A file pixel R, G, B = 204, 51, 102 is, by GIVEPose's cv2 rule, NOCS (0.3, -0.3, 0.1); our encoder writes
+    exactly that pixel for that point and our decoder reads it back."""
+    from PIL import Image
+
+    from ivfc_tools import conventions as cv
+    from helpers.independent import read_like_givepose
+
+    p = tmp_path / "one_coor_0.png"
+    Image.fromarray(np.array([[[204, 51, 102]]], np.uint8)).save(p)        # file order R, G, B
+    got, fg, _ = read_like_givepose(p)
+    assert fg[0, 0] and np.allclose(got[0, 0], [0.3, -0.3, 0.1], atol=1e-6)
+    point = np.array([[[0.3, -0.3, 0.1]]])
+    np.testing.assert_array_equal(cv.encode_coord(point, np.ones((1, 1), bool)), [[[204, 51, 102]]])
+    np.testing.assert_allclose(cv.decode_coord(np.asarray(Image.open(p))), point, atol=1e-6)
+
+
 def test_mug_export_round_trips_through_the_official_decoding(mug_scene, tmp_path):
+    """cv2-read + GIVEPose's decoding + its mug step s0 (c + T0) gives trimesh's ray cast of the mug in the label
+    frame (independent of the backend that rendered the PNG)."""
+    from helpers.independent import assert_export_png_exact
+
     root, frames, spd = mug_scene
     w = Worker("raycast", MapParams(map_size=16), root / "PRIORS")
     written = export_givepose(frames, root, w, tmp_path / "gp", ("ivfc",), progress=False)
     assert len(written) == sum(len(f.instances) for f in frames)
     n_mugs = 0
     for f in frames:
-        rc = RaycastBackend(f.width, f.height)
-        rc.add_mesh("mug", spd)
         for inst in f.instances:
             if inst.category != "mug":
                 continue
             n_mugs += 1
-            png = np.asarray(Image.open(export_png_path(tmp_path / "gp", f, root, inst.index, "ivfc")))
-            got, fg = official_decode(png, SHIFT, SCALE)
-            _, want, mask = rc.object_coords("mug", inst.s, inst.R, inst.t, f.K)   # label (mug) frame
-            assert mask.sum() > 200 and (fg != mask).mean() < 1e-4
-            both = fg & mask
-            forced = png[..., 0][both] == 1                  # R raised from 0 to 1 (x = -0.5): one step off
-            err = np.abs(got[both] - want[both]).max(-1)
-            assert err[~forced].max() <= SCALE * 0.5 / 255 + 1e-5   # half an 8-bit step, in the mug frame
-            assert err[forced].max(initial=0) <= SCALE * 1.5 / 255 + 1e-5
+            assert_export_png_exact(export_png_path(tmp_path / "gp", f, root, inst.index, "ivfc"), spd, inst.s,
+                                    inst.R, inst.t, f.K, f.width, f.height,
+                                    post=lambda c: SCALE * (c + SHIFT.astype(np.float32)), scale=SCALE)
     assert n_mugs >= 2
 
 

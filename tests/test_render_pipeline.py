@@ -225,29 +225,33 @@ def test_cli_commands(data, tmp_path):
 
 
 def test_export_givepose_pngs(data, tmp_path):
-    from PIL import Image
-
+    """Every exported PNG, read with cv2 and decoded by GIVEPose's rule, is trimesh's ray cast of its mesh through
+    the frame camera (an independent intersector, not the backend that rendered it)."""
     from ivfc_tools.render.export import export_givepose, export_png_path
-    from helpers.render_fixtures import fixture_consensus
+    from helpers.independent import assert_export_png_exact, read_like_givepose
+    from helpers.render_fixtures import fixture_consensus, fixture_models
     from ivfc_tools.render.worker import Worker
-    from ivfc_tools.render.raycast import RaycastBackend
 
     root, frames = data
     w = Worker("raycast", MapParams(map_size=16), root / "PRIORS")
     written = export_givepose(frames[:1], root, w, tmp_path / "gp", ("ivfc", "nocs", "ball"), progress=False)
     assert len(written) == 3 * len(frames[0].instances)
-    f, inst = frames[0], frames[0].instances[0]
-    p = export_png_path(tmp_path / "gp", f, root, inst.index, "ivfc")
-    assert p == tmp_path / "gp" / "IVFC" / "scene_1" / f"{f.frame.split('/')[-1]}_coor_{inst.index}.png"
-    img = np.asarray(Image.open(p))
-    assert img.shape == (f.height, f.width, 3)
-    fg = img[..., 0] > 0
-    rc = RaycastBackend(f.width, f.height)
-    rc.add_mesh("c", fixture_consensus()[inst.category])
-    _, coords, mask = rc.object_coords("c", inst.s, inst.R, inst.t, f.K)
-    assert (fg != mask).mean() < 1e-4
-    dec = cv.decode_coord(img)[mask]
-    assert np.abs(dec - coords[mask]).max() <= 0.5 / 255 + 1e-6 + 1 / 255 * (coords[mask][:, 0] < -0.498).any()
+    f = frames[0]
+    p = export_png_path(tmp_path / "gp", f, root, f.instances[0].index, "ivfc")
+    assert p == tmp_path / "gp" / "IVFC" / "scene_1" / f"{f.frame.split('/')[-1]}_coor_{f.instances[0].index}.png"
+    for inst in f.instances:
+        for m, mesh in (("ivfc", fixture_consensus()[inst.category]), ("nocs", fixture_models()[inst.model])):
+            assert_export_png_exact(export_png_path(tmp_path / "gp", f, root, inst.index, m), mesh, inst.s, inst.R,
+                                    inst.t, f.K, f.width, f.height)
+        # Ball: on the sphere |p| = 0.5 and on its pixel's ray through the frame camera, to the 8-bit step
+        got, fg, _ = read_like_givepose(export_png_path(tmp_path / "gp", f, root, inst.index, "ball"))
+        assert fg.sum() > 200
+        p = got[fg].astype(np.float64)
+        assert np.abs(np.linalg.norm(p, axis=1) - 0.5).max() < 3 ** 0.5 * 0.5 / 255 + 1e-3
+        X = cv.to_camera(p, inst.s, inst.R, inst.t)
+        vs, us = np.nonzero(fg)
+        step_px = 3 ** 0.5 * 1.5 / 255 * inst.s / X[:, 2].min() * f.K[0, 0]
+        assert np.abs(cv.project(X, f.K) - np.stack([us + 0.5, vs + 0.5], 1)).max() < step_px
 
 
 def test_cli_fails_when_nothing_can_be_rendered(data, tmp_path, monkeypatch):

@@ -80,8 +80,6 @@ def test_cli_errors_are_one_line(synth, tmp_path):
 
 
 def test_cli_export_givepose_paths_and_encoding(synth, tmp_path):
-    from PIL import Image
-
     from ivfc_tools.render.cli import export
     from ivfc_tools.datasets import open_dataset
 
@@ -94,13 +92,12 @@ def test_cli_export_givepose_paths_and_encoding(synth, tmp_path):
     inst = f.instances[0]
     p = out / "IVFC" / "Real" / "test" / f"{f.frame}_coor_{inst.index}.png"
     assert p.is_file() and (out / "NOCS" / "Real" / "test" / f"{f.frame}_coor_{inst.index}.png").is_file()
-    img = np.asarray(Image.open(p))
-    assert img.shape == (f.height, f.width, 3)
-    fg = img[..., 0] > 0
-    assert 0 < fg.sum() < fg.size
-    # decoded colours are NOCS coordinates (pixel-exact agreement is tested in test_render_pipeline)
-    c = cv.decode_coord(img)[fg].astype(np.float64)
-    assert np.all(np.abs(c) <= 0.5 + 1 / 255)
+    # what GIVEPose's loader decodes (cv2 read) is trimesh's ray cast of the consensus mesh (the NOCS maps of the
+    # fixture models: test_render_pipeline; synth's instance meshes are too large for trimesh's pure-numpy caster)
+    from helpers.independent import assert_export_png_exact
+    from ivfc_tools.prior.store import load_consensus
+
+    assert_export_png_exact(p, load_consensus(priors, inst.category), inst.s, inst.R, inst.t, f.K, f.width, f.height)
     r = CliRunner().invoke(export, ["--dataset", "real275", "--root", str(data), "--split", "test", "--priors",
                                     str(priors), "--out", str(out), "--maps", "foo"])
     assert r.exit_code != 0 and "foo" in r.output
