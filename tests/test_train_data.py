@@ -158,12 +158,13 @@ def test_mean_sizes_and_bad_input(shards, tmp_path):
         D.list_shards(str(tmp_path / "nothing-*.tar"))
 
 
-@pytest.mark.skipif(not os.environ.get("IVFC_TEST_SHARDS"), reason="set IVFC_TEST_SHARDS to shards of ivfc render")
-def test_real_render_shards_geometry():
-    """The same crop checks on shards made by the real pipeline (ivfc synth -> build-prior -> render)."""
+def test_real_render_shards_geometry(render_shards):
+    """The same crop checks on shards written by run_render (``IVFC_TEST_SHARDS``: other shards of ivfc render)."""
+    n = 0
     for train in (False, True):
-        ds = D.ShardDataset(os.environ["IVFC_TEST_SHARDS"], input_size=64, train=train)
+        ds = D.ShardDataset(os.environ.get("IVFC_TEST_SHARDS") or render_shards, input_size=64, train=train)
         for s in ds:
+            n += 1
             _map_pixels_project_to_their_source_pixels(s)
             if not train:
                 (cx, cy), w, h = D.bbox_center_size(s["meta"].bbox_xyxy)
@@ -172,6 +173,7 @@ def test_real_render_shards_geometry():
                 np.testing.assert_allclose(centre, [2 * cx / W - 1, 2 * cy / H - 1], atol=1e-5)
             R_back = allo_to_ego(s["R_allo"][None].double(), s["t"][None].double())[0]
             np.testing.assert_allclose(R_back.numpy(), s["meta"].R, atol=1e-5)
+    assert n >= 12
 
 
 def test_map_size_and_cache_give_the_same_samples(shards):

@@ -8,6 +8,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ivfc_tools import conventions as cv
+from ivfc_tools.render.crop import crop_box
 from ivfc_tools.shards.sample import CropMeta, Sample, SampleMeta
 from ivfc_tools.shards.writer import ShardWriter, encode_sample
 
@@ -70,16 +71,9 @@ def make_sample(key, frame, index, cid, s, R, t, dataset="real275", split="test"
     uv = cv.project(cv.to_camera(corners, s, R, t), K)
     x1, y1 = np.floor(uv.min(0)).astype(int)
     x2, y2 = np.ceil(uv.max(0)).astype(int)
-    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
-    side = PAD * max(x2 - x1, y2 - y1)
-    box = [cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2]
-
-    def crop_K(n):
-        f = n / side
-        return np.array([[K[0, 0] * f, 0, (K[0, 2] - box[0]) * f], [0, K[1, 1] * f, (K[1, 2] - box[1]) * f],
-                         [0, 0, 1]])
-
-    K_map, K_rgb = crop_K(MAP_SIZE), crop_K(RGB_SIZE)
+    crop = crop_box((x1, y1, x2, y2), PAD)              # the renderer's crop box and crop cameras
+    box = list(crop.xyxy)
+    K_map, K_rgb = crop.K(K, MAP_SIZE), crop.K(K, RGB_SIZE)
     ch = {}
     masks = {}
     for m, shape in (("nocs", "box"), ("ivfc", "ellipsoid"), ("ball", "ball")):
