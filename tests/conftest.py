@@ -21,20 +21,34 @@ def synth_tiny(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture(scope="session")
-def render_shards(tmp_path_factory) -> str:
-    """Shards written by ``run_render`` (raycast, 64² maps, 128² RGB) of 3 exactly known 640×480 frames
-    (helpers.render_fixtures.make_scenes): the real render→train handover. A glob of the tars. Read-only."""
-    from helpers.render_fixtures import make_scenes
+RENDER_PARAMS = dict(map_size=64, rgb_size=128)
+
+
+def render_config(root, out, **kw):
+    """The RenderConfig of :func:`render_run` (raycast, shard size 4), writing to ``out``; ``kw`` overrides."""
     from ivfc_tools.render.config import RenderConfig
     from ivfc_tools.render.maps import MapParams
+
+    kw = {"backend": "raycast", "shard_size": 4, "progress": False, **kw}
+    return RenderConfig(dataset="real275", split="test", root=str(root), priors=Path(root) / "PRIORS", out=out,
+                        params=MapParams(**RENDER_PARAMS), **kw)
+
+
+@pytest.fixture(scope="session")
+def render_run(tmp_path_factory):
+    """``run_render`` (raycast, 64² maps, 128² RGB, 4 samples per shard) of 3 exactly known 640×480 frames
+    (helpers.render_fixtures.make_scenes) -> (frames, dataset root, output folder). Read-only: copy to modify."""
+    from helpers.render_fixtures import make_scenes
     from ivfc_tools.render.run import run_render
 
-    root = tmp_path_factory.mktemp("render_shards")
+    root = tmp_path_factory.mktemp("render_run")
     frames = make_scenes(root / "data", n_frames=3, per_frame=3, seed=11, width=640, height=480)
-    cfg = RenderConfig(dataset="real275", split="test", root=str(root / "data"), priors=root / "data" / "PRIORS",
-                       out=root / "shards", params=MapParams(map_size=64, rgb_size=128), progress=False,
-                       backend="raycast", shard_size=4)
-    res = run_render(frames, cfg)
+    res = run_render(frames, render_config(root / "data", root / "shards"))
     assert res.samples == sum(len(f.instances) for f in frames) > 0
-    return str(root / "shards" / "*.tar")
+    return frames, root / "data", root / "shards"
+
+
+@pytest.fixture(scope="session")
+def render_shards(render_run) -> str:
+    """The tars of :func:`render_run` as a glob: the real render→train handover."""
+    return str(render_run[2] / "*.tar")

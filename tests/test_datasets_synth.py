@@ -2,7 +2,7 @@
 
 Checks by meaning: every split reads without errors; the label poses explain the pixels (decoded _coord.png
 mapped by s R p + t lands on the back-projected depth); with the label pkls removed the derived poses match
-the generator's labels (median rotation < 1 deg, translation < 3 mm, scale < 1%).
+the generator's labels (median and max bounded per layout, DERIVED_BOUNDS).
 """
 import shutil
 from pathlib import Path
@@ -80,8 +80,16 @@ def _truth_and_copy_without_labels(synth, tmp_path, name, split, marker):
     return truth, copy
 
 
+# median / max bounds per layout (rotation deg, translation mm, |s/s_gt - 1|), a margin over the measured
+# `ivfc synth --scale tiny --seed 3` values: REAL275 train 0.022 / 0.18 deg, 0.039 / 0.068 mm, 0 / 0;
+# CAMERA25 train 0.055 / 0.19 deg, 0.072 / 0.29 mm, 0.028 / 0.12 %
+DERIVED_BOUNDS = {"real275": ((0.04, 0.3), (0.06, 0.1), (1e-4, 1e-4)),
+                  "camera25": ((0.08, 0.3), (0.1, 0.4), (5e-4, 2e-3))}
+
+
 @pytest.mark.parametrize("name,split,marker", [LAYOUTS[0], LAYOUTS[2]])
 def test_derived_poses_match_generator_labels(synth, tmp_path, name, split, marker):
+    """Every labelled instance gets a derived pose, at the README's accuracy (median and max bounded)."""
     truth, copy = _truth_and_copy_without_labels(synth, tmp_path, name, split, marker)
     errs = []
     for fr in open_dataset(name, copy, split, derive=True, cache_dir=tmp_path / "cache").frames():
@@ -95,8 +103,9 @@ def test_derived_poses_match_generator_labels(synth, tmp_path, name, split, mark
     q = np.percentile(errs, [50, 90, 100], axis=0)
     print(f"\n{name} {split}: {len(errs)} instances (median/p90/max): rotation {q[:, 0].round(3)} deg, "
           f"translation {q[:, 1].round(3)} mm, scale {(100 * q[:, 2]).round(3)} %")
-    assert len(errs) >= 0.8 * len(truth)
-    assert q[0, 0] < 1.0 and q[0, 1] < 3.0 and q[0, 2] < 0.01
+    assert len(errs) == len(truth) >= 10
+    for k, (med, mx) in enumerate(DERIVED_BOUNDS[name]):
+        assert q[0, k] < med and q[2, k] < mx, (k, q[:, k])
 
 
 @pytest.mark.parametrize("name,split,marker", [LAYOUTS[1], LAYOUTS[3]])

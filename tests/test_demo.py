@@ -3,6 +3,7 @@ re-run skips the finished steps."""
 import json
 import pickle
 
+import pytest
 from click.testing import CliRunner
 
 from ivfc_tools import conventions as cv
@@ -10,6 +11,7 @@ from ivfc_tools.cli import main
 from ivfc_tools.datasets import open_dataset
 
 
+@pytest.mark.slow
 def test_demo_tiny_runs_every_stage_and_resumes(tmp_path):
     out = tmp_path / "demo"
     res = CliRunner().invoke(main, ["demo", "--out", str(out), "--scale", "tiny", "--iters", "20"])
@@ -42,6 +44,27 @@ def test_demo_tiny_runs_every_stage_and_resumes(tmp_path):
     log = [json.loads(line) for line in (out / "run" / "log.jsonl").read_text().splitlines() if line.strip()]
     assert log and log[-1]["total"] < log[0]["total"]
 
+    # 20 iterations beat the same network at initialization, over every test instance (no IoU matching: the
+    # robust measures at this scale): median rotation error and median t/s error
+    inst = json.loads((out / "eval" / "instances.json").read_text())
+    assert inst["trained"]["n"] == inst["untrained"]["n"] == n_inst
+    assert inst["trained"]["median_deg"] < inst["untrained"]["median_deg"]
+    assert inst["trained"]["median_shift_d"] < inst["untrained"]["median_shift_d"]
+
     again = CliRunner().invoke(main, ["demo", "--out", str(out), "--scale", "tiny", "--iters", "20"])
     assert again.exit_code == 0, again.output
     assert again.output.count("done already") == len(steps)
+
+    # an interrupted train step (its output there, its done marker not): re-run with --resume, continuing the
+    # finished run (no new iterations), then eval redone from scratch: the same metrics
+    ckpt = {p.name: p.read_bytes() for p in (out / "run").glob("*.pt")}
+    (out / ".done" / "train").unlink()
+    (out / ".done" / "eval").unlink()
+    third = CliRunner().invoke(main, ["demo", "--out", str(out), "--scale", "tiny", "--iters", "20"])
+    assert third.exit_code == 0, third.output
+    assert third.output.count("done already") == len(steps) - 2
+    assert any(line.startswith("[demo] $ ivfc train") and line.endswith("--resume") for line in third.output.splitlines())
+    assert {p.name: p.read_bytes() for p in (out / "run").glob("*.pt")}.keys() == ckpt.keys()
+    log2 = [json.loads(line) for line in (out / "run" / "log.jsonl").read_text().splitlines() if line.strip()]
+    assert [r["total"] for r in log2] == [r["total"] for r in log]
+    assert json.loads((out / "eval" / "metrics.json").read_text())["scale_agnostic"] == m["scale_agnostic"]

@@ -102,6 +102,9 @@ def inspect(path, as_json):
     except ValueError as e:
         raise click.ClickException(str(e)) from None
     click.echo(json.dumps(rep, indent=1, default=str) if as_json else format_report(rep))
+    bad = [s["name"] for s in rep.get("shards") or [] if s.get("matches_manifest") is False]
+    if bad:  # the report is printed in full first; the exit status tells scripts the render is not intact
+        raise click.ClickException(f"{path}: {len(bad)} shard(s) do not match the manifest: {', '.join(bad)}")
 
 
 @click.command("preview", cls=Command)
