@@ -43,15 +43,10 @@ def _bilinear(img, x, y):
     return acc
 
 
-@pytest.mark.parametrize("stride", [1, 2])
-def test_random_offsets_match_brute_force_sampler(stride):
-    g = torch.Generator().manual_seed(1)
-    N, C, H, W, G, k = 2, 4, 6, 5, 2, 3
-    Ho, Wo = (H - 1) // stride + 1, (W - 1) // stride + 1
-    value = torch.randn(N, C, H, W, generator=g, dtype=torch.float64)
-    offset = torch.randn(N, Ho, Wo, G, k * k, 2, generator=g, dtype=torch.float64) * 1.5
-    mask = torch.rand(N, Ho, Wo, G, k * k, generator=g, dtype=torch.float64)
-    out = dcnv3_sample(value, offset, mask, k, stride=stride)
+def _brute_force(value, offset, mask, k, stride):
+    """sum_P mask * bilinear(value_g, centre + grid + offset) pixel by pixel, in Python floats (3x3, dilation 1)."""
+    N, C = value.shape[:2]
+    _, Ho, Wo, G, _, _ = offset.shape
     ref = torch.zeros(N, C, Ho, Wo, dtype=torch.float64)
     cg = C // G
     for n in range(N):
@@ -67,24 +62,47 @@ def test_random_offsets_match_brute_force_sampler(stride):
                             y = i * stride + (iy - 1) + float(offset[n, i, j, gi, p, 1])
                             acc += float(mask[n, i, j, gi, p]) * _bilinear(value[n, c], x, y)
                     ref[n, c, i, j] = acc
-    assert torch.allclose(out, ref, atol=1e-10)
+    return ref
 
 
-def test_layer_with_random_offsets_is_differentiable_and_uses_offsets():
+@pytest.mark.parametrize("stride", [1, 2])
+def test_random_offsets_match_brute_force_sampler(stride):
+    g = torch.Generator().manual_seed(1)
+    N, C, H, W, G, k = 2, 4, 6, 5, 2, 3
+    Ho, Wo = (H - 1) // stride + 1, (W - 1) // stride + 1
+    value = torch.randn(N, C, H, W, generator=g, dtype=torch.float64)
+    offset = torch.randn(N, Ho, Wo, G, k * k, 2, generator=g, dtype=torch.float64) * 1.5
+    mask = torch.rand(N, Ho, Wo, G, k * k, generator=g, dtype=torch.float64)
+    out = dcnv3_sample(value, offset, mask, k, stride=stride)
+    assert torch.allclose(out, _brute_force(value, offset, mask, k, stride), atol=1e-10)
+
+
+def test_layer_with_input_dependent_offsets_matches_brute_force_and_is_differentiable():
+    """Offset and mask predictors with random weights (not only biases: a fresh layer's are zero), so offsets
+    differ from pixel to pixel; the layer equals input_proj -> brute-force sampling -> output_proj."""
     torch.manual_seed(2)
-    layer = DCNv3(8, 8, stride=2, group=4)
+    layer = DCNv3(8, 8, stride=2, group=4).double()
     with torch.no_grad():
+        assert layer.offset.weight.abs().max() == 0 and layer.mask.weight.abs().max() == 0   # zero-initialised
+        layer.offset.weight.normal_(std=0.5)
         layer.offset.bias.normal_(std=0.7)
+        layer.mask.weight.normal_()
         layer.mask.bias.normal_()
-    x = torch.randn(1, 8, 8, 8, requires_grad=True)
+    x = torch.randn(1, 8, 8, 8, dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        off, mask = layer.offsets_and_mask(x)
+        assert off.std(dim=(1, 2)).min() > 0.1 and off.abs().max() > 1.0      # input-dependent, sub-pixel and beyond
+        expect = _lin(_brute_force(_lin(x, layer.input_proj), off, mask, 3, 2), layer.output_proj)
     y = layer(x)
     assert y.shape == (1, 8, 4, 4)
+    assert torch.allclose(y, expect, atol=1e-10)
     y.square().sum().backward()
     assert layer.offset.weight.grad.abs().sum() > 0 and layer.mask.weight.grad.abs().sum() > 0
     assert x.grad.abs().sum() > 0
-    # offsets actually move the samples: output differs from the zero-offset layer
+    # offsets actually move the samples: output differs from the same layer with its offset predictor zeroed
     with torch.no_grad():
-        ref = DCNv3(8, 8, stride=2, group=4)
+        ref = DCNv3(8, 8, stride=2, group=4).double()
         ref.load_state_dict(layer.state_dict())
+        ref.offset.weight.zero_()
         ref.offset.bias.zero_()
         assert (ref(x) - y).abs().max() > 1e-3
