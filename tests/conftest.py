@@ -52,3 +52,19 @@ def render_run(tmp_path_factory):
 def render_shards(render_run) -> str:
     """The tars of :func:`render_run` as a glob: the real render→train handover."""
     return str(render_run[2] / "*.tar")
+
+
+@pytest.fixture(scope="session")
+def spd_priors(tmp_path_factory) -> Path:
+    """All six consensus meshes of SPD's released priors, built once through the acceptance command line
+    ``ivfc build-prior --method import-spd --spd-file <ivfc_tools/data> --out P``. Read-only."""
+    from click.testing import CliRunner
+
+    from ivfc_tools.data import SPD_MEAN_POINTS
+    from ivfc_tools.prior.cli import build_prior
+
+    out = tmp_path_factory.mktemp("spd") / "P"
+    res = CliRunner().invoke(build_prior, ["--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--out",
+                                           str(out)])
+    assert res.exit_code == 0, res.output
+    return out

@@ -57,6 +57,7 @@ def unlabelled(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_derived_poses_match_ground_truth(unlabelled, tmp_path):
     _, truth = F.build()
     before = sorted(p.relative_to(unlabelled) for p in unlabelled.rglob("*"))

@@ -12,10 +12,20 @@ from ivfc_tools.datasets import open_dataset
 
 
 @pytest.mark.slow
-def test_demo_tiny_runs_every_stage_and_resumes(tmp_path):
+def test_demo_tiny_runs_every_stage_and_resumes(tmp_path, spd_priors):
+    """The build-prior step's output is the session's ``spd_priors`` (the same import-spd command line, built
+    once for the whole suite), placed as a finished step; every other stage runs here."""
+    import shutil
+
+    from ivfc_tools.prior.store import manifest_hash
+
     out = tmp_path / "demo"
+    shutil.copytree(spd_priors, out / "priors")
+    (out / ".done").mkdir(parents=True)
+    (out / ".done" / "build-prior").write_text(json.dumps({"seconds": 0.0, "args": ["build-prior"]}) + "\n")
     res = CliRunner().invoke(main, ["demo", "--out", str(out), "--scale", "tiny", "--iters", "20"])
     assert res.exit_code == 0, res.output
+    assert res.output.count("done already") == 1 and "build-prior: done already" in res.output
     steps = ["synth", "build-prior", "render-real275-train", "render-camera25-train", "render-real275-test",
              "train", "eval"]
     assert sorted(p.name for p in (out / ".done").iterdir()) == sorted(steps)
@@ -26,6 +36,7 @@ def test_demo_tiny_runs_every_stage_and_resumes(tmp_path):
     n_inst = sum(len(f.instances) for f in frames)
     manifest = json.loads((out / "shards" / "real275-test" / "manifest.json").read_text())
     assert manifest["totals"]["samples"] == n_inst > 0
+    assert manifest["priors_hash"] == manifest_hash(out / "priors")         # rendered with those priors
     pkls = sorted((out / "eval" / "results").glob("*.pkl"))
     assert len(pkls) == len(frames)
     with open(pkls[0], "rb") as f:

@@ -53,6 +53,7 @@ def test_coords_lie_on_mesh_surface_and_on_the_pixel_ray(renderer):
     assert np.abs(X[:, 2] - depth[mask]).max() < 1e-5
 
 
+@pytest.mark.slow
 def test_silhouette_matches_raycasting_exactly(renderer):
     """MSAA off: the coverage mask equals an independent ray cast up to a few edge pixels."""
     mesh = _nocs_mesh(trimesh.creation.capsule(height=0.5, radius=0.2, count=[24, 24]))

@@ -62,6 +62,7 @@ def test_build_prior_checks_its_extras_before_writing(monkeypatch, tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+@pytest.mark.slow
 def test_import_spd_without_torch_or_matplotlib(monkeypatch, tmp_path):
     """The core prior path: SPD priors -> consensus meshes; only preview.png is left out."""
     from ivfc_tools.prior.build import build_priors

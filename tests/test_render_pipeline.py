@@ -119,6 +119,7 @@ def test_partition_union_equals_single_run_and_resume(data, tmp_path):
         run_render(frames, _cfg(root, part, resume=True, params=MapParams(map_size=32, rgb_size=64)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend,workers", [("egl", 2), ("raycast", 3)])
 def test_workers_give_identical_shards(data, tmp_path, backend, workers):
     """egl workers are spawned, raycast workers forked (with the parent's consensus meshes): same bytes."""

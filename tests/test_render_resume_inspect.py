@@ -4,6 +4,7 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from conftest import render_config
@@ -55,6 +56,7 @@ def test_inspect_mismatch_exits_nonzero_naming_the_shard(render_run, tmp_path):
     assert [s["name"] for s in rep["shards"] if s["matches_manifest"] is False] == [name]
 
 
+@pytest.mark.slow
 def test_wild6d_rendered_end_to_end(synth_tiny, tmp_path):
     """Every Wild6D test instance becomes a sample whose maps are on the consensus surface and its pixel rays."""
     import trimesh

@@ -1,7 +1,5 @@
 """``ivfc render`` end to end on ``ivfc synth --scale tiny`` data through the real dataset reader and the CLI."""
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,14 +13,12 @@ synth_cli = pytest.importorskip("ivfc_tools.synth.cli")
 
 
 @pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth")
-    data = root / "data"
-    r = subprocess.run([sys.executable, "-m", "ivfc_tools.cli", "synth", "--out", str(data), "--scale", "tiny",
-                        "--layouts", "real275", "--seed", "1"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
+def synth(synth_tiny, tmp_path_factory):
+    """The session's ``ivfc synth --scale tiny`` data (read-only: the dataset is never written to) and priors."""
     from helpers.render_fixtures import write_priors
 
+    root = tmp_path_factory.mktemp("synth")
+    data = next(p for p in [synth_tiny, *sorted(synth_tiny.glob("*"))] if (p / "Real").is_dir())
     priors = write_priors(root / "PRIORS", cv.CATEGORIES)
     return root, data, priors
 
@@ -44,7 +40,7 @@ def test_cli_render_on_synth_maps_are_exact(synth):
     assert man["totals"]["instances"] == n_inst and man["totals"]["samples"] == n_inst - len(man["skipped"])
     assert man["totals"]["samples"] > 0
     insts = {cv.sample_key(f.frame, i.index): i for f in frames for i in f.instances}
-    n_checked = 0
+    n_checked, worst = 0, 0.0
     for s in man["shards"]:
         for key, members in iter_shard(out / s["name"]):
             smp = decode_members(members, key)
@@ -57,14 +53,16 @@ def test_cli_render_on_synth_maps_are_exact(synth):
                 mask = ch[f"mask.{m}"] > 0.5
                 p = np.stack([ch[c] for c in cv.COORD_CHANNELS[m]], -1)[mask].astype(np.float64)
                 _, dist, _ = trimesh.proximity.closest_point(mesh, p)
-                assert dist.max() < 1e-4, (key, m, dist.max())
+                worst = max(worst, dist.max())
                 uv = cv.project(cv.to_camera(p, inst.s, inst.R, inst.t), Km)
                 vs, us = np.nonzero(mask)
-                assert np.abs(uv - np.stack([us + 0.5, vs + 0.5], 1)).max() < 2e-3
+                assert np.abs(uv - np.stack([us + 0.5, vs + 0.5], 1)).max() < 1e-5
             vis, nocs = ch["mask.visible"] > 0.5, ch["mask.nocs"] > 0.5
             assert (vis & ~nocs).sum() <= max(0.05 * vis.sum(), 3)  # resampling edges only
             n_checked += 1
     assert n_checked == man["totals"]["samples"]
+    print(f"synth render: max surface distance {worst:.3g} NOCS units")
+    assert worst < 2e-7      # raycast on synth's finer instance meshes (README: 7e-8 on the test scenes)
 
 
 def test_cli_errors_are_one_line(synth, tmp_path):
