@@ -94,8 +94,11 @@ def test_a_category_without_usable_meshes_exits_1(flat_meshes, tmp_path):
 def test_built_consensus_is_watertight_and_manifold(flat_meshes, tmp_path, method, recon):
     pytest.importorskip("pymeshlab") if recon == "pymeshlab" else None
     out = tmp_path / "P"
+    # pymeshlab's screened Poisson needs denser input than open3d's: from 256 points it closes only part of the
+    # bottle (watertight, mean distance 0.13 to the points); 1024 points, the default, give 0.015
+    n_points = "1024" if recon == "pymeshlab" else "256"
     args = ["--meshes", str(flat_meshes), "--layout", "flat", "--categories", "bottle", "--method", method,
-            "--points", "256", "--poisson-depth", "6", "--recon", recon, "--out", str(out)]
+            "--points", n_points, "--poisson-depth", "6", "--recon", recon, "--out", str(out)]
     args += ["--epochs", "40", "--ae-width", "0.125", "--ae-lr", "1e-3"] if method == "spd-ae" else ["--epochs", "60"]
     r = CliRunner().invoke(build_prior, args)
     assert r.exit_code == 0, r.output

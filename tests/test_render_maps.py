@@ -63,7 +63,7 @@ def _platform_here() -> str:
 
 def _render_in_subprocess(platform, root, out):
     """The scenes rendered by a GL platform in a fresh process (one GL platform per process); EXRs in ``out``."""
-    code = ("import sys\nfrom pathlib import Path\n"
+    code = ("from pathlib import Path\n"
             "from helpers.render_fixtures import make_scenes\nfrom test_render_maps import SCENES, _render_all\n"
             "from ivfc_tools.shards.writer import encode_sample\nfrom ivfc_tools import conventions as cv\n"
             f"frames = make_scenes({str(root)!r}, **SCENES)\n"
@@ -99,7 +99,7 @@ def _check_on_surface_and_ray(ch, meta, f, inst, surf_tol, ball_tol, px_tol, dep
     Km = meta.crop.K_map
     s, R, t = inst.s, inst.R, inst.t
     x0, y0, x1, _ = meta.crop.box_xyxy
-    per_px = (x1 - x0) / PARAMS.map_size if meta.crop.map_size == PARAMS.map_size else None
+    per_px = (x1 - x0) / meta.crop.map_size                 # source pixels per map pixel
     surfaces = {"nocs": fixture_models()[inst.model], "ivfc": fixture_consensus()[inst.category], "ball": None}
     for m, mesh in surfaces.items():
         mask = ch[f"mask.{m}"] > 0.5
