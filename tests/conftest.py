@@ -21,24 +21,11 @@ def synth_tiny(tmp_path_factory) -> Path:
     return out
 
 
-RENDER_PARAMS = dict(map_size=64, rgb_size=128)
-
-
-def render_config(root, out, **kw):
-    """The RenderConfig of :func:`render_run` (raycast, shard size 4), writing to ``out``; ``kw`` overrides."""
-    from ivfc_tools.render.config import RenderConfig
-    from ivfc_tools.render.maps import MapParams
-
-    kw = {"backend": "raycast", "shard_size": 4, "progress": False, **kw}
-    return RenderConfig(dataset="real275", split="test", root=str(root), priors=Path(root) / "PRIORS", out=out,
-                        params=MapParams(**RENDER_PARAMS), **kw)
-
-
 @pytest.fixture(scope="session")
 def render_run(tmp_path_factory):
     """``run_render`` (raycast, 64² maps, 128² RGB, 4 samples per shard) of 3 exactly known 640×480 frames
     (helpers.render_fixtures.make_scenes) -> (frames, dataset root, output folder). Read-only: copy to modify."""
-    from helpers.render_fixtures import make_scenes
+    from helpers.render_fixtures import make_scenes, render_config
     from ivfc_tools.render.run import run_render
 
     root = tmp_path_factory.mktemp("render_run")

@@ -74,7 +74,8 @@ def test_demo_tiny_runs_every_stage_and_resumes(tmp_path, spd_priors):
     third = CliRunner().invoke(main, ["demo", "--out", str(out), "--scale", "tiny", "--iters", "20"])
     assert third.exit_code == 0, third.output
     assert third.output.count("done already") == len(steps) - 2
-    assert any(line.startswith("[demo] $ ivfc train") and line.endswith("--resume") for line in third.output.splitlines())
+    lines = third.output.splitlines()
+    assert any(line.startswith("[demo] $ ivfc train") and line.endswith("--resume") for line in lines)
     assert {p.name: p.read_bytes() for p in (out / "run").glob("*.pt")}.keys() == ckpt.keys()
     log2 = [json.loads(line) for line in (out / "run" / "log.jsonl").read_text().splitlines() if line.strip()]
     assert [r["total"] for r in log2] == [r["total"] for r in log]

@@ -19,7 +19,8 @@ def _rx(deg):
 
 
 def _expected(rot_max, off_max):
-    ok = [c for c in ROT_DEG if (rot_max is None or ROT_DEG[c] < rot_max) and (off_max is None or OFFSET_D[c] < off_max)]
+    ok = [c for c in ROT_DEG
+          if (rot_max is None or ROT_DEG[c] < rot_max) and (off_max is None or OFFSET_D[c] < off_max)]
     return 100.0 * len(ok) / len(ROT_DEG)
 
 

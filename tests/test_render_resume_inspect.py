@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from conftest import render_config
+from helpers.render_fixtures import render_config
 from ivfc_tools import conventions as cv
 from ivfc_tools.fsutil import file_sha256
 from ivfc_tools.render.run import run_render

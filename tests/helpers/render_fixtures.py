@@ -116,3 +116,18 @@ def make_scenes(root, n_frames: int = 4, per_frame: int = 3, seed: int = 0, widt
                             depth_path=root / f"{frame}_depth.png", mask_path=root / f"{frame}_mask.png", K=K,
                             width=width, height=height, instances=kept))
     return frames
+
+
+RENDER_PARAMS = dict(map_size=64, rgb_size=128)
+"""Map parameters of the session fixture ``render_run`` (tests/conftest.py)."""
+
+
+def render_config(root, out, **kw):
+    """RenderConfig of a REAL275-test render of ``root`` (its PRIORS) to ``out``: raycast, RENDER_PARAMS, 4 samples
+    per shard, as the session fixture ``render_run`` (tests/conftest.py); ``kw`` overrides."""
+    from ivfc_tools.render.config import RenderConfig
+    from ivfc_tools.render.maps import MapParams
+
+    kw = {"backend": "raycast", "shard_size": 4, "progress": False, **kw}
+    return RenderConfig(dataset="real275", split="test", root=str(root), priors=Path(root) / "PRIORS", out=out,
+                        params=MapParams(**RENDER_PARAMS), **kw)
