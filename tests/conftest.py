@@ -19,3 +19,39 @@ def synth_tiny(tmp_path_factory) -> Path:
     res = CliRunner().invoke(synth, ["--out", str(out), "--scale", "tiny", "--seed", str(SYNTH_TINY_SEED)])
     assert res.exit_code == 0, res.output
     return out
+
+
+@pytest.fixture(scope="session")
+def render_run(tmp_path_factory):
+    """``run_render`` (raycast, 64² maps, 128² RGB, 4 samples per shard) of 3 exactly known 640×480 frames
+    (helpers.render_fixtures.make_scenes) -> (frames, dataset root, output folder). Read-only: copy to modify."""
+    from helpers.render_fixtures import make_scenes, render_config
+    from ivfc_tools.render.run import run_render
+
+    root = tmp_path_factory.mktemp("render_run")
+    frames = make_scenes(root / "data", n_frames=3, per_frame=3, seed=11, width=640, height=480)
+    res = run_render(frames, render_config(root / "data", root / "shards"))
+    assert res.samples == sum(len(f.instances) for f in frames) > 0
+    return frames, root / "data", root / "shards"
+
+
+@pytest.fixture(scope="session")
+def render_shards(render_run) -> str:
+    """The tars of :func:`render_run` as a glob: the real render→train handover."""
+    return str(render_run[2] / "*.tar")
+
+
+@pytest.fixture(scope="session")
+def spd_priors(tmp_path_factory) -> Path:
+    """All six consensus meshes of SPD's released priors, built once through the acceptance command line
+    ``ivfc build-prior --method import-spd --spd-file <ivfc_tools/data> --out P``. Read-only."""
+    from click.testing import CliRunner
+
+    from ivfc_tools.data import SPD_MEAN_POINTS
+    from ivfc_tools.prior.cli import build_prior
+
+    out = tmp_path_factory.mktemp("spd") / "P"
+    res = CliRunner().invoke(build_prior, ["--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--out",
+                                           str(out)])
+    assert res.exit_code == 0, res.output
+    return out
