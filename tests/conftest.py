@@ -51,7 +51,8 @@ def spd_priors(tmp_path_factory) -> Path:
     from ivfc_tools.prior.cli import build_prior
 
     out = tmp_path_factory.mktemp("spd") / "P"
+    # --allow-topology: SPD's camera prior does not reach genus 0 within the tolerance (README, build-prior)
     res = CliRunner().invoke(build_prior, ["--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--out",
-                                           str(out)])
+                                           str(out), "--allow-topology"])
     assert res.exit_code == 0, res.output
     return out

@@ -78,12 +78,11 @@ def _watertight(priors, cat, close=True):
         assert trimesh.proximity.closest_point(mesh, pts)[1].mean() < 0.02
 
 
-@pytest.mark.xfail(strict=False, reason="exit code for a category without usable meshes is being changed in prior/")
 def test_a_category_without_usable_meshes_exits_1(flat_meshes, tmp_path):
     out = tmp_path / "P"
     r = CliRunner().invoke(build_prior, ["--meshes", str(flat_meshes), "--layout", "flat", "--categories",
                                          "bottle,mug", "--method", "chamfer-mean", "--epochs", "30", "--points", "256",
-                                         "--poisson-depth", "6", "--out", str(out)])
+                                         "--grid", "0.008", "--out", str(out)])
     assert r.exit_code == 1, r.output
     assert "mug" in r.output and "Traceback" not in r.output
 
@@ -98,7 +97,7 @@ def test_built_consensus_is_watertight_and_manifold(flat_meshes, tmp_path, metho
     # bottle (watertight, mean distance 0.13 to the points); 1024 points, the default, give 0.015
     n_points = "1024" if recon == "pymeshlab" else "256"
     args = ["--meshes", str(flat_meshes), "--layout", "flat", "--categories", "bottle", "--method", method,
-            "--points", n_points, "--poisson-depth", "6", "--recon", recon, "--out", str(out)]
+            "--points", n_points, "--grid", "0.008", "--recon", recon, "--out", str(out)]
     args += ["--epochs", "40", "--ae-width", "0.125", "--ae-lr", "1e-3"] if method == "spd-ae" else ["--epochs", "60"]
     r = CliRunner().invoke(build_prior, args)
     assert r.exit_code == 0, r.output
@@ -110,7 +109,7 @@ def test_built_consensus_is_watertight_and_manifold(flat_meshes, tmp_path, metho
 def test_mug_frame_spd_keeps_spds_mug_prior(tmp_path):
     out = tmp_path / "P"
     r = CliRunner().invoke(build_prior, ["--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--categories",
-                                         "mug", "--mug-frame", "spd", "--poisson-depth", "6", "--out", str(out)])
+                                         "mug", "--mug-frame", "spd", "--grid", "0.008", "--out", str(out)])
     assert r.exit_code == 0, r.output
     pts = store.load_prior_points(out, "mug")
     np.testing.assert_allclose(pts, np.load(SPD_MEAN_POINTS)[cv.CATEGORIES.index("mug")], atol=1e-6)

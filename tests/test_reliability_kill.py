@@ -90,7 +90,7 @@ def _consistent(priors: Path) -> bool:
 
 
 def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
-    """build-prior over an existing PRIORS (other --poisson-depth: other meshes), killed 0.3 s after its start and
+    """build-prior over an existing PRIORS (other --grid: other meshes), killed 0.3 s after its start and
     at 0.5, 0.8 and 1.1 times the first build's duration (while it writes its meshes), leaves the old tree byte for
     byte or a complete new one; the next build removes the dead builds' stages."""
     from click.testing import CliRunner
@@ -103,9 +103,9 @@ def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
     args = ["build-prior", "--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--out", str(priors),
             "--categories", "bowl,mug"]
     t0 = time.monotonic()
-    r = CliRunner().invoke(main, [*args, "--poisson-depth", "6"])
+    r = CliRunner().invoke(main, [*args, "--grid", "0.008"])
     assert r.exit_code == 0, r.output
-    took = time.monotonic() - t0   # the rebuild (depth 8, plus start-up) takes longer: these kills fall inside it
+    took = time.monotonic() - t0   # the rebuild (the default, finer grid, plus start-up) takes longer: the kills fall inside it
     old = tree(priors)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     outcomes = []
