@@ -96,8 +96,8 @@ def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
     from ivfc_tools.datasets import open_dataset
-    from ivfc_tools.render.maps import MapParams
     from ivfc_tools.render.config import RenderConfig
+    from ivfc_tools.render.maps import MapParams
     from ivfc_tools.render.run import run_render
     from ivfc_tools.render.timing import StageClock
     from ivfc_tools.render.worker import prestart

@@ -59,7 +59,8 @@ def main() -> None:
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"local --workers {args.cpus}: {walls['local']:.1f} s ({n / walls['local']:.1f} inst/s); ray {args.cpus} "
           f"CPUs: {walls['ray']:.1f} s ({n / walls['ray']:.1f} inst/s); overhead "
-          f"{(walls['ray'] - walls['local']) / n_shards:+.2f} s per shard; shards identical: {tars['ray'] == tars['local']}")
+          f"{(walls['ray'] - walls['local']) / n_shards:+.2f} s per shard; "
+          f"shards identical: {tars['ray'] == tars['local']}")
 
 
 if __name__ == "__main__":

@@ -8,10 +8,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from helpers.render_fixtures import make_scenes
 from ivfc_tools.render.maps import MapParams, render_instance
 from ivfc_tools.render.worker import Worker, read_frame_images
 from ivfc_tools.shards.writer import encode_sample
+
+from helpers.render_fixtures import make_scenes
 
 
 def main() -> None:

@@ -25,8 +25,9 @@ def synth_tiny(tmp_path_factory) -> Path:
 def render_run(tmp_path_factory):
     """``run_render`` (raycast, 64² maps, 128² RGB, 4 samples per shard) of 3 exactly known 640×480 frames
     (helpers.render_fixtures.make_scenes) -> (frames, dataset root, output folder). Read-only: copy to modify."""
-    from helpers.render_fixtures import make_scenes, render_config
     from ivfc_tools.render.run import run_render
+
+    from helpers.render_fixtures import make_scenes, render_config
 
     root = tmp_path_factory.mktemp("render_run")
     frames = make_scenes(root / "data", n_frames=3, per_frame=3, seed=11, width=640, height=480)

@@ -5,12 +5,13 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from helpers import datasets_fixtures as F
 from ivfc_tools import conventions as cv
 from ivfc_tools.datasets import open_dataset
 from ivfc_tools.datasets.cli import datasets as datasets_cli
 from ivfc_tools.datasets.derive import align_similarity, umeyama
 from ivfc_tools.datasets.labels import read_label
+
+from helpers import datasets_fixtures as F
 
 
 def _sim(seed):

@@ -4,9 +4,10 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from helpers import datasets_fixtures as F
 from ivfc_tools.datasets.cli import datasets as datasets_cli
 from ivfc_tools.fsutil import file_sha256
+
+from helpers import datasets_fixtures as F
 
 ray = pytest.importorskip("ray")
 

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from helpers import datasets_fixtures as F
 from ivfc_tools import conventions as cv
 from ivfc_tools.datasets import DatasetError, open_dataset
 from ivfc_tools.datasets import io as dio
 from ivfc_tools.datasets.cli import datasets as datasets_cli
+
+from helpers import datasets_fixtures as F
 
 
 @pytest.fixture(scope="module")

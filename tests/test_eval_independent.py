@@ -4,10 +4,10 @@ so each class's AP at a threshold is 100 if its error is within it and 0 otherwi
 matched at 3D IoU > 0.1 (the NOCS pose APs count only such pairs), so the APs and the all-instance accuracy agree."""
 import numpy as np
 import pytest
+from test_train_data_shards import half_extents, make_sample, random_pose
 
 from ivfc_tools.train.evaluate import instance_accuracy, results_per_frame
 from ivfc_tools.train.metrics import evaluate
-from test_train_data_shards import half_extents, make_sample, random_pose
 
 ROT_DEG = {1: 3.0, 2: 7.0, 3: 12.0, 4: 4.0, 5: 15.0, 6: 8.0}   # per class id; about x, so symmetric classes count it
 OFFSET_D = {1: 0.1, 2: 0.3, 3: 0.1, 4: 0.35, 5: 0.1, 6: 0.3}    # t/s error, units of the NOCS diagonal d = 1

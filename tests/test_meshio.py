@@ -5,8 +5,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from ivfc_tools.meshio import (MeshError, farthest_point_sampling, load_nocs_mesh, nocs_points,
-                               normalize_to_nocs, sample_surface)
+from ivfc_tools.meshio import (
+    MeshError,
+    farthest_point_sampling,
+    load_nocs_mesh,
+    nocs_points,
+    normalize_to_nocs,
+    sample_surface,
+)
 
 # an axis-aligned box [0,2]x[0,1]x[0,4] with outward winding (1-based OBJ indices)
 BOX_V = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [0, 1, 0], [0, 0, 4], [2, 0, 4], [2, 1, 4], [0, 1, 4]], float)

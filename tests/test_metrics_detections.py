@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from test_train_data_shards import write_shards
 
 from ivfc_tools.cli import main
 from ivfc_tools.train import detections as D
 from ivfc_tools.train import trainer as T
 from ivfc_tools.train.results import load_results_dir
-from test_train_data_shards import write_shards
 
 torch.set_num_threads(1)
 

@@ -5,10 +5,10 @@ a cube shifted by delta along x keeps IoU (L - delta)/(L + delta), also when tur
 """
 import numpy as np
 import pytest
+from test_metrics import result, rot, sRT
 
 from ivfc_tools.conventions import CLASS_IDS
 from ivfc_tools.train import metrics as M
-from test_metrics import result, rot, sRT
 
 LAP = CLASS_IDS["laptop"]
 CUBE = np.ones(3) / np.sqrt(3)
@@ -34,7 +34,7 @@ def protocol_case():
 
 
 def test_preconditions_of_the_constructed_case():
-    A, B = cube([-0.5, 0, 1.5]), cube([0.5, 0, 1.5])
+    B = cube([0.5, 0, 1.5])
     P2 = cube([0.5 + DELTA, 0, 1.5], rot("y", 90))
     assert M.iou_3d(P2, B, CUBE, CUBE, False) == pytest.approx(0.2)
     assert M.iou_3d(P2, B, CUBE, CUBE, False, nocs_axis_bug=True) > 0.1  # matched at 0.1 under both protocols

@@ -3,10 +3,10 @@ import json
 
 import numpy as np
 from PIL import Image
+from test_metrics import imperfect, perfect, result, scene
 
 from ivfc_tools.train import metrics as M
 from ivfc_tools.train.report import write_report
-from test_metrics import imperfect, perfect, result, scene
 
 
 def test_report_files(tmp_path):

@@ -68,7 +68,8 @@ def test_import_spd_without_torch_or_matplotlib(monkeypatch, tmp_path):
     from ivfc_tools.prior.build import build_priors
 
     _absent(monkeypatch, "torch", "matplotlib", "pymeshlab")
-    manifest = build_priors(tmp_path, method="import-spd", spd_file=SPD_MEAN_POINTS, categories=("can",), progress=False)
+    manifest = build_priors(tmp_path, method="import-spd", spd_file=SPD_MEAN_POINTS, categories=("can",),
+                            progress=False)
     files = manifest["categories"]["can"]["files"]
     assert sorted(files) == ["consensus.obj", "consensus.ply", "prior_points.npy", "report.json"]
     assert sorted(p.name for p in (tmp_path / "can").iterdir()) == sorted(files)
@@ -78,7 +79,7 @@ def test_import_spd_without_torch_or_matplotlib(monkeypatch, tmp_path):
 
 def test_preview_without_matplotlib(monkeypatch):
     """The contact sheet is drawn with Pillow: without matplotlib it only falls back to Pillow's own font."""
-    from PIL import ImageDraw, Image
+    from PIL import Image, ImageDraw
 
     from ivfc_tools.render.preview import font
 

@@ -5,13 +5,14 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image, ImageFont
 
-from helpers.render_fixtures import make_scenes
 from ivfc_tools.render import preview as pv
 from ivfc_tools.render.cli import preview as preview_cli
 from ivfc_tools.render.config import RenderConfig
 from ivfc_tools.render.maps import MapParams
 from ivfc_tools.render.run import run_render
 from ivfc_tools.shards.reader import iter_samples, iter_shard
+
+from helpers.render_fixtures import make_scenes
 
 
 @pytest.fixture(scope="module")

@@ -9,18 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from test_train_data_shards import write_shards
 
-from helpers import datasets_fixtures as F
-from helpers.hostile import (edited_shard, fails_with_one_line, small_tmpfs, tar_members, tree, unwritable_dir,
-                             write_tar)
-from helpers.render_fixtures import make_scenes, write_priors
 from ivfc_tools import conventions as cv
 from ivfc_tools.cli import main
 from ivfc_tools.outlock import hold
 from ivfc_tools.render.config import RenderConfig, RenderError
 from ivfc_tools.render.maps import MapParams
 from ivfc_tools.render.run import run_render
-from test_train_data_shards import write_shards
+
+from helpers import datasets_fixtures as F
+from helpers.hostile import edited_shard, fails_with_one_line, small_tmpfs, tar_members, tree, unwritable_dir, write_tar
+from helpers.render_fixtures import make_scenes, write_priors
 
 
 @pytest.fixture(scope="module")

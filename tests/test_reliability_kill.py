@@ -10,9 +10,10 @@ from pathlib import Path
 
 import pytest
 
+from ivfc_tools import conventions as cv
+
 from helpers import datasets_fixtures as F
 from helpers.render_fixtures import write_priors
-from ivfc_tools import conventions as cv
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -95,9 +96,10 @@ def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
     byte or a complete new one; the next build removes the dead builds' stages."""
     from click.testing import CliRunner
 
-    from helpers.hostile import tree
     from ivfc_tools.cli import main
     from ivfc_tools.data import SPD_MEAN_POINTS
+
+    from helpers.hostile import tree
 
     priors = tmp_path / "PRIORS"
     args = ["build-prior", "--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--out", str(priors),
@@ -105,7 +107,7 @@ def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
     t0 = time.monotonic()
     r = CliRunner().invoke(main, [*args, "--grid", "0.008"])
     assert r.exit_code == 0, r.output
-    took = time.monotonic() - t0   # the rebuild (the default, finer grid, plus start-up) takes longer: the kills fall inside it
+    took = time.monotonic() - t0   # the rebuild (default, finer grid, plus start-up) takes longer: kills fall inside
     old = tree(priors)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     outcomes = []

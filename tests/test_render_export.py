@@ -10,6 +10,7 @@ from ivfc_tools.datasets.labels import apply_mug_meta
 from ivfc_tools.render.export import ExportError, export_givepose, export_png_path, missing_labels
 from ivfc_tools.render.maps import MapParams
 from ivfc_tools.render.worker import Worker
+
 from helpers.render_fixtures import fixture_consensus, make_scenes
 
 SHIFT, SCALE = np.array([0.06, -0.02, 0.01]), 0.85        # an SPD mug_meta entry [T0, s0]
@@ -40,6 +41,7 @@ def test_coord_png_channels_pinned_by_a_hand_made_pixel(tmp_path):
     from PIL import Image
 
     from ivfc_tools import conventions as cv
+
     from helpers.independent import read_like_givepose
 
     p = tmp_path / "one_coor_0.png"

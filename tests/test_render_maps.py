@@ -16,14 +16,15 @@ import pytest
 import trimesh
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.backends import make_backend
 from ivfc_tools.crop import crop_bilinear, crop_bilinear_reference, crop_box, crop_nearest
 from ivfc_tools.datasets.io import read_color, read_mask
-from ivfc_tools.shards.exr import read_exr
-from helpers.render_fixtures import fixture_consensus, fixture_models, make_scenes
+from ivfc_tools.render.backends import make_backend
 from ivfc_tools.render.maps import MapParams, render_instance
+from ivfc_tools.shards.exr import read_exr
 from ivfc_tools.shards.sample import SampleMeta
 from ivfc_tools.shards.writer import encode_sample
+
+from helpers.render_fixtures import fixture_consensus, fixture_models, make_scenes
 
 PARAMS = MapParams(map_size=96, rgb_size=128)
 SCENES = dict(n_frames=3, per_frame=3, seed=3, width=640, height=480)

@@ -11,12 +11,13 @@ import pytest
 from click.testing import CliRunner
 
 from ivfc_tools import conventions as cv
-from helpers.render_fixtures import make_scenes
-from ivfc_tools.render.maps import MapParams
 from ivfc_tools.fsutil import file_sha256 as sha256_file
 from ivfc_tools.render.config import RenderConfig, RenderError
+from ivfc_tools.render.maps import MapParams
 from ivfc_tools.render.run import run_render
 from ivfc_tools.shards.reader import count_samples, iter_shard
+
+from helpers.render_fixtures import make_scenes
 
 PARAMS = MapParams(map_size=48, rgb_size=64)
 
@@ -229,9 +230,10 @@ def test_export_givepose_pngs(data, tmp_path):
     """Every exported PNG, read with cv2 and decoded by GIVEPose's rule, is trimesh's ray cast of its mesh through
     the frame camera (an independent intersector, not the backend that rendered it)."""
     from ivfc_tools.render.export import export_givepose, export_png_path
+    from ivfc_tools.render.worker import Worker
+
     from helpers.independent import assert_export_png_exact, read_like_givepose
     from helpers.render_fixtures import fixture_consensus, fixture_models
-    from ivfc_tools.render.worker import Worker
 
     root, frames = data
     w = Worker("raycast", MapParams(map_size=16), root / "PRIORS")
@@ -258,7 +260,8 @@ def test_export_givepose_pngs(data, tmp_path):
 def test_cli_fails_when_nothing_can_be_rendered(data, tmp_path, monkeypatch):
     import copy
 
-    from ivfc_tools.render import cli as rcli, split
+    from ivfc_tools.render import cli as rcli
+    from ivfc_tools.render import split
 
     root, frames = data
     fr = copy.deepcopy(frames[:1])

@@ -7,12 +7,13 @@ import re
 import pytest
 from click.testing import CliRunner
 
-from helpers import datasets_fixtures as F
-from helpers.render_fixtures import write_priors
 from ivfc_tools import conventions as cv
 from ivfc_tools.cli import main
 from ivfc_tools.datasets import open_dataset
 from ivfc_tools.fsutil import file_sha256
+
+from helpers import datasets_fixtures as F
+from helpers.render_fixtures import write_priors
 
 pytestmark = pytest.mark.slow
 

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from helpers.render_fixtures import render_config
 from ivfc_tools import conventions as cv
 from ivfc_tools.fsutil import file_sha256
 from ivfc_tools.render.run import run_render
+
+from helpers.render_fixtures import render_config
 
 
 def _tree(out):
@@ -61,10 +62,11 @@ def test_wild6d_rendered_end_to_end(synth_tiny, tmp_path):
     """Every Wild6D test instance becomes a sample whose maps are on the consensus surface and its pixel rays."""
     import trimesh
 
-    from helpers.render_fixtures import write_priors
     from ivfc_tools.datasets import open_dataset
     from ivfc_tools.render.cli import render
     from ivfc_tools.shards.reader import decode_members, iter_shard
+
+    from helpers.render_fixtures import write_priors
 
     root = next(p for p in [synth_tiny, *sorted(synth_tiny.glob("*"))] if (p / "test_set").is_dir())
     priors = write_priors(tmp_path / "PRIORS", cv.CATEGORIES)

@@ -111,8 +111,8 @@ def test_finalize_merges_parts_without_rehashing(synth, single, tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     assert {s["compressor"] for s in man["shards"]} == {man["versions"]["deflate"]}
     assert "deflate wheel" in man["versions"]["deflate"]
-    for p in [out / "manifest.json", out / ".ivfc-render" / "params.json", out / ".ivfc-render" / man["shards"][0]["name"]
-              .replace(".tar", ".tar.json")]:
+    state = out / ".ivfc-render" / man["shards"][0]["name"].replace(".tar", ".tar.json")
+    for p in [out / "manifest.json", out / ".ivfc-render" / "params.json", state]:
         assert p.stat().st_mode & 0o777 == 0o666 & ~_umask(), p
     with open(out / man["shards"][0]["name"], "ab") as f:
         f.write(b"\0" * 512)

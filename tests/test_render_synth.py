@@ -24,10 +24,10 @@ def synth(synth_tiny, tmp_path_factory):
 
 
 def test_cli_render_on_synth_maps_are_exact(synth):
+    from ivfc_tools.datasets import open_dataset
     from ivfc_tools.meshio import load_nocs_mesh
     from ivfc_tools.prior.store import load_consensus
     from ivfc_tools.render.cli import render
-    from ivfc_tools.datasets import open_dataset
 
     root, data, priors = synth
     out = root / "out"
@@ -79,8 +79,8 @@ def test_cli_errors_are_one_line(synth, tmp_path):
 
 
 def test_cli_export_givepose_paths_and_encoding(synth, tmp_path):
-    from ivfc_tools.render.cli import export
     from ivfc_tools.datasets import open_dataset
+    from ivfc_tools.render.cli import export
 
     root, data, priors = synth
     out = tmp_path / "gp"
@@ -93,8 +93,9 @@ def test_cli_export_givepose_paths_and_encoding(synth, tmp_path):
     assert p.is_file() and (out / "NOCS" / "Real" / "test" / f"{f.frame}_coor_{inst.index}.png").is_file()
     # what GIVEPose's loader decodes (cv2 read) is trimesh's ray cast of the consensus mesh (the NOCS maps of the
     # fixture models: test_render_pipeline; synth's instance meshes are too large for trimesh's pure-numpy caster)
-    from helpers.independent import assert_export_png_exact
     from ivfc_tools.prior.store import load_consensus
+
+    from helpers.independent import assert_export_png_exact
 
     assert_export_png_exact(p, load_consensus(priors, inst.category), inst.s, inst.R, inst.t, f.K, f.width, f.height)
     r = CliRunner().invoke(export, ["--dataset", "real275", "--root", str(data), "--split", "test", "--priors",

@@ -6,6 +6,7 @@ import tarfile
 
 import numpy as np
 import pytest
+from test_train_data_shards import make_sample, random_pose
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.errors import IvfcError
@@ -13,7 +14,6 @@ from ivfc_tools.shards import ShardError
 from ivfc_tools.shards.reader import count_samples, decode_members, iter_shard, split_name
 from ivfc_tools.shards.sample import SampleMeta
 from ivfc_tools.shards.writer import ShardWriter, encode_sample
-from test_train_data_shards import make_sample, random_pose
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,9 @@
 import pytest
 
 from ivfc_tools.fsutil import file_sha256
-from ivfc_tools.shards.splitting import SplittingWriter
 from ivfc_tools.shards import ShardError
 from ivfc_tools.shards.reader import iter_shard
+from ivfc_tools.shards.splitting import SplittingWriter
 
 
 def read_shard(path):

@@ -3,9 +3,9 @@ import json
 
 import pytest
 from click.testing import CliRunner
+from test_train_data_shards import write_shards
 
 from ivfc_tools.cli import main
-from test_train_data_shards import write_shards
 
 
 @pytest.fixture(scope="module")

@@ -4,12 +4,12 @@ import os
 import numpy as np
 import pytest
 import torch
+from test_train_data_shards import COLORS, half_extents, write_shards
 from torch.utils.data import DataLoader
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.train import data as D
 from ivfc_tools.train.geometry import allo_to_ego, site_encode
-from test_train_data_shards import COLORS, half_extents, write_shards
 
 torch.set_num_threads(1)
 N = 18

@@ -11,6 +11,7 @@ from ivfc_tools.shards import ShardError
 from ivfc_tools.shards.reader import decode_members
 from ivfc_tools.shards.writer import encode_sample
 from ivfc_tools.train import data as D
+
 from helpers.render_fixtures import fixture_models, make_scenes
 
 

@@ -7,13 +7,13 @@ from collections import Counter
 import numpy as np
 import pytest
 import torch
+from test_train_data_shards import write_shards
 from torch.utils.data import DataLoader
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.shards.writer import ShardWriter
 from ivfc_tools.train import data as D
 from ivfc_tools.train import sampling as S
-from test_train_data_shards import write_shards
 
 torch.set_num_threads(1)
 MEAN = {cid: [0.5, 0.5, 0.5] for cid in cv.CATEGORY_OF_ID}

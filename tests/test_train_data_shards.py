@@ -41,8 +41,8 @@ def _ray_ellipsoid(o, d, radii):
     o, d = o / radii, d / radii
     a, b, c = (d * d).sum(1), 2 * (o * d).sum(1), (o * o).sum(1) - 1
     disc = b * b - 4 * a * c
-    l = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
-    return (disc >= 0) & (l > 0), l
+    lam = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+    return (disc >= 0) & (lam > 0), lam
 
 
 def _cast(K_crop, n, s, R, t, shape, cid, extents=None):
@@ -51,16 +51,16 @@ def _cast(K_crop, n, s, R, t, shape, cid, extents=None):
     o = np.broadcast_to(-R.T @ t / s, rays.shape)
     d = rays @ R / s                      # object-frame direction per unit camera z
     if shape == "box":
-        hit, l, axis = _ray_box(o, d, half_extents(cid, extents))
+        hit, lam, axis = _ray_box(o, d, half_extents(cid, extents))
     elif shape == "ellipsoid":
-        hit, l = _ray_ellipsoid(o, d, half_extents(cid, extents) * 1.1)
-        axis = np.zeros(len(l), int)
+        hit, lam = _ray_ellipsoid(o, d, half_extents(cid, extents) * 1.1)
+        axis = np.zeros(len(lam), int)
     else:
-        hit, l = _ray_ellipsoid(o, d, np.full(3, 0.5))
-        axis = np.zeros(len(l), int)
-    p = o + l[:, None] * d
+        hit, lam = _ray_ellipsoid(o, d, np.full(3, 0.5))
+        axis = np.zeros(len(lam), int)
+    p = o + lam[:, None] * d
     p[~hit] = 0
-    depth = np.where(hit, l, 0.0)         # camera z = l since rays have z = 1
+    depth = np.where(hit, lam, 0.0)       # camera z = lam since rays have z = 1
     return (p.reshape(n, n, 3).astype(np.float32), hit.reshape(n, n), depth.reshape(n, n).astype(np.float32),
             axis.reshape(n, n))
 
@@ -128,7 +128,8 @@ def write_shards(out, n_samples, per_shard, seed=0, split="test", per_frame=2, s
         cid = i % 6 + 1
         ext = None
         if size_jitter:
-            ext = np.asarray(EXTENTS[cid]) * np.random.default_rng([seed, i]).uniform(1 - size_jitter, 1 + size_jitter, 3)
+            jitter = np.random.default_rng([seed, i]).uniform(1 - size_jitter, 1 + size_jitter, 3)
+            ext = np.asarray(EXTENTS[cid]) * jitter
         smp = make_sample(key, frame, index, cid, s, R, t, split=split, occlude=i % 3 == 0, extents=ext)
         w.add(key, encode_sample(smp, half=False))
     w.close()

@@ -7,12 +7,12 @@ import sys
 import fsspec
 import pytest
 import torch
+from test_train_data_shards import write_shards
 
 from ivfc_tools.train import data as D
 from ivfc_tools.train import sampling as S
 from ivfc_tools.train import shardspec as SS
 from ivfc_tools.train import trainer as T
-from test_train_data_shards import write_shards
 
 torch.set_num_threads(1)
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from test_train_data_shards import make_sample, write_shards
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.train import trainer as T
@@ -15,7 +16,6 @@ from ivfc_tools.train.evaluate import evaluate_checkpoint, results_per_frame
 from ivfc_tools.train.metrics import evaluate
 from ivfc_tools.train.optim import Ranger, centralize
 from ivfc_tools.train.results import load_results_dir
-from test_train_data_shards import make_sample, write_shards
 
 torch.set_num_threads(1)
 SMALL = dict(pose_channels=16, pose_fc=(64, 32))

@@ -9,8 +9,7 @@ from ivfc_tools import conventions as C
 from ivfc_tools.train import geometry as G
 from ivfc_tools.train.backbones import ConvNeXt, ResNet, build_backbone, load_pretrained
 from ivfc_tools.train.losses import compute_losses, rotate_map
-from ivfc_tools.train.model import (GIVEPose, MapEncoder, ModelConfig, ORACLES, PatchPnP, TopDownDecoder,
-                                    VARIANTS)
+from ivfc_tools.train.model import ORACLES, VARIANTS, GIVEPose, MapEncoder, ModelConfig, PatchPnP, TopDownDecoder
 
 torch.set_num_threads(1)
 
@@ -56,8 +55,8 @@ def make_batch(B=4, S=128, M=64, seed=0, upright=False):
         yaw = (torch.rand(B, generator=g) * 2 - 1) * math.radians(45)
         tilt = torch.rand(B, generator=g) * math.radians(50) + math.radians(20)
         c, s_ = torch.cos(tilt), torch.sin(tilt)
-        o, l = torch.zeros(B), torch.ones(B)
-        Rx = torch.stack((torch.stack((l, o, o), -1), torch.stack((o, c, -s_), -1), torch.stack((o, s_, c), -1)), -2)
+        o, one = torch.zeros(B), torch.ones(B)
+        Rx = torch.stack((torch.stack((one, o, o), -1), torch.stack((o, c, -s_), -1), torch.stack((o, s_, c), -1)), -2)
         R = Rx @ G.y_rotation(yaw)
     else:
         R = _rotations(B, g)

@@ -8,11 +8,11 @@ import time
 
 import pytest
 import torch
+from test_train_model import make_batch
 
 from ivfc_tools.train.geometry import rotation_error_deg
 from ivfc_tools.train.losses import compute_losses
 from ivfc_tools.train.model import GIVEPose, ModelConfig
-from test_train_model import make_batch
 
 torch.set_num_threads(1)
 

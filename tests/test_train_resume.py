@@ -10,9 +10,9 @@ import time
 
 import pytest
 import torch
+from test_train_data_shards import write_shards
 
 from ivfc_tools.train import trainer as T
-from test_train_data_shards import write_shards
 
 torch.set_num_threads(1)
 TINY = dict(input_size=32, map_size=8)          # the cpu-small network on 32 px crops, 8 px maps

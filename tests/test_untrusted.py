@@ -12,19 +12,20 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from test_train_data_shards import write_shards
 
-from helpers import datasets_fixtures as F
-from helpers.render_fixtures import write_priors
 from ivfc_tools import conventions as cv
 from ivfc_tools import safeload
 from ivfc_tools.cli import main
 from ivfc_tools.datasets import DatasetError, require_outside
+from ivfc_tools.datasets import io as dio
 from ivfc_tools.datasets.labels import read_label
 from ivfc_tools.datasets.layout import cache_label_path
-from ivfc_tools.datasets import io as dio
 from ivfc_tools.train import results as R
 from ivfc_tools.train import trainer as T
-from test_train_data_shards import write_shards
+
+from helpers import datasets_fixtures as F
+from helpers.render_fixtures import write_priors
 
 
 class Payload:

@@ -6,8 +6,16 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import (Group, cache_dir_option, emit_summary, note, output_options, progress_enabled,
-                       resolve_workers, workers_option)
+from ..cliutil import (
+    Group,
+    cache_dir_option,
+    emit_summary,
+    note,
+    output_options,
+    progress_enabled,
+    resolve_workers,
+    workers_option,
+)
 
 
 def _common(f):

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageFile
 
+from .. import conventions as cv
 from .. import fsutil
 from ..errors import IvfcError
 from ..safeload import UnsafePickleError, load_pickle
-from .. import conventions as cv
 
 ImageFile.LOAD_TRUNCATED_IMAGES = False  # a truncated PNG must fail loudly, never decode half an image
 

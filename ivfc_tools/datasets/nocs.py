@@ -212,7 +212,7 @@ class NocsDataset(Dataset):
             if al is None:
                 skipped.append((i, why, "filter"))
                 continue
-            cls, model, synset = meta[i][1], meta[i][2], meta[i][3]
+            cls, model = meta[i][1], meta[i][2]
             s, R, t = al.s, al.R, al.t
             if self.mug_meta is not None and cls == cv.CLASS_IDS["mug"]:
                 if model not in self.mug_meta:

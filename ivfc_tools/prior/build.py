@@ -24,9 +24,9 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from ..conventions import CATEGORIES
 from ..errors import IvfcError
 from ..extras import available, ensure
-from ..conventions import CATEGORIES
 from ..fsutil import atomic_path, file_sha256, package_versions, write_text
 from ..meshio import farthest_point_sampling, write_obj
 from . import chamfer, consensus, loading, publish, report, topology

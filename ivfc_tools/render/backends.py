@@ -1,7 +1,8 @@
 """Interchangeable map backends behind one factory: ``make_backend('egl'|'osmesa'|'raycast', w, h)``.
 
 Every backend has ``add_mesh(key, trimesh)``, ``has(key)``, ``resize(w, h)``, ``close()`` and
-``object_coords(key, s, R, t, K, rays=None) -> (depth (h, w) float32 m, coords (h, w, 3) float32 NOCS, mask (h, w) bool)``:
+``object_coords(key, s, R, t, K, rays=None)`` -> (depth (h, w) float32 m, coords (h, w, 3) float32 NOCS,
+mask (h, w) bool):
 the amodal surface of one cached mesh at pose X = s R p + t through the (3, 3) camera K, pixel centres at +0.5
 (``rays``: an optional rays.PosedRays of the same K, size and pose, which the raycast backend reuses).
 """
@@ -16,8 +17,8 @@ class GLBackend:
     """Depth rendering (MSAA off) + back-projection through the inverse pose, via gl.renderer.Renderer."""
 
     def __init__(self, width: int, height: int, platform: str):
-        from ..gl.renderer import Renderer
         from ..gl.context import choose_platform
+        from ..gl.renderer import Renderer
 
         got = choose_platform(platform)
         if got != platform:

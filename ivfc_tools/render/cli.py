@@ -7,11 +7,19 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import (Command, Group, cache_dir_option, comma_list_option, emit_summary, output_options,
-                       progress_enabled, resolve_workers, workers_option)
+from ..cliutil import (
+    Command,
+    Group,
+    cache_dir_option,
+    comma_list_option,
+    emit_summary,
+    output_options,
+    progress_enabled,
+    resolve_workers,
+    workers_option,
+)
 from .backends import BACKENDS
 from .skips import DEFAULT_MAX_SKIP_FRACTION
-
 
 _BACKEND_HELP = "raycast: open3d, exact to ~1e-8 NOCS; egl|osmesa: GL depth, ~1e-4 at 128² (sub-pixel snapping)"
 
@@ -215,11 +223,11 @@ def preview(path, out, n):
 def export(fmt, dataset, root, split, priors, cache_dir, derive, mug_meta, labels_in_mug_frame, out, maps, backend,
            ball_radius, max_skip_fraction, quiet, as_json):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
+    from ..prior.store import load_consensus
     from .export import export_givepose
     from .maps import MapParams
     from .preflight import check_priors_dir, require_instances
     from .split import read_split
-    from ..prior.store import load_consensus
     from .worker import Worker
 
     check_priors_dir(priors)

@@ -20,7 +20,6 @@ from ..datasets.base import Frame, Instance
 from ..shards.sample import CropMeta, Sample, SampleMeta
 from .rays import PosedRays
 
-
 N_POINTS = 1024
 """Model points per sample (GIVEPose / SPD: 1024)."""
 

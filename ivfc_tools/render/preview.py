@@ -16,7 +16,6 @@ from ..shards.exr import read_exr
 from ..shards.reader import decode_members, iter_shard
 from ..shards.sample import SampleMeta
 
-
 SHOWN = (*(c for m in cv.COORD_MAPS for c in cv.COORD_CHANNELS[m]), *cv.MASK_CHANNELS)
 """The channels a row shows."""
 

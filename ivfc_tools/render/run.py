@@ -23,15 +23,25 @@ from ..outlock import LockError, hold
 from ..prior.store import PriorStoreError, load_consensus, priors_hash
 from ..prior.verify import verify_consensus
 from ..procpool import WorkerError
-from ..shards.splitting import SplittingWriter
 from ..shards import ShardError
+from ..shards.splitting import SplittingWriter
 from .config import RenderConfig, RenderError
 from .manifest import recorded, write_manifest
-from .plan import (ShardPlan, check_params, new_state, plan_items, plan_shards, save_state, shard_items, shard_name,
-                   tasks_for)
+from .plan import (
+    ShardPlan,
+    check_params,
+    new_state,
+    plan_items,
+    plan_shards,
+    save_state,
+    shard_items,
+    shard_name,
+    tasks_for,
+)
 from .planfile import check_plan_params, make_plan, planned_items, skips_json, write_plan
 from .timing import NO_CLOCK
 from .worker import Worker, prestart, start_workers
+
 
 @dataclass
 class RenderResult:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 from .config import RenderConfig
 from .maps import MapParams
-from .preflight import check_priors_dir, require_instances
 from .planfile import frames_of, read_plan
+from .preflight import check_priors_dir, require_instances
 from .run import RenderResult, run_render, write_render_plan
 from .skips import DEFAULT_MAX_SKIP_FRACTION
 from .worker import prestart

@@ -10,6 +10,7 @@ import numpy as np
 import trimesh
 
 from .. import conventions as cv
+from ..crop import single_threaded
 from ..datasets.base import Frame, Instance
 from ..datasets.io import DatasetError, read_color, read_mask
 from ..meshio import load_nocs_mesh
@@ -17,7 +18,6 @@ from ..prior.store import load_consensus
 from ..procpool import OrderedWorkers
 from ..shards.writer import encode_sample
 from .backends import make_backend
-from ..crop import single_threaded
 from .maps import MapParams, model_surface_points, render_instance
 from .timing import NO_CLOCK, StageClock
 

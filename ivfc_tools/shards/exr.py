@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
-from ..errors import IvfcError
 from .. import conventions as cv
+from ..errors import IvfcError
 from .deflate import compress_maps
 
 HALF_EXACT_PREFIXES = ("mask.",)
@@ -57,7 +57,8 @@ def _attr(name: str, type_name: str, value: bytes) -> bytes:
 
 
 def _header(names: list[str], dtypes: dict, w: int, h: int, meta_json: str) -> bytes:
-    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", _PIXEL_TYPE[dtypes[n].kind, dtypes[n].itemsize], 0, 1, 1)
+    chlist = b"".join(n.encode() + b"\0"
+                      + struct.pack("<iB3xii", _PIXEL_TYPE[dtypes[n].kind, dtypes[n].itemsize], 0, 1, 1)
                       for n in names) + b"\0"
     box = struct.pack("<iiii", 0, 0, w - 1, h - 1)
     return b"".join([

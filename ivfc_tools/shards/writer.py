@@ -1,7 +1,8 @@
 """Writing deterministic webdataset tar shards: sample encoding (JSON, EXR, PNG) and the shard writer.
 
 A shard is a plain tar (GNU format) whose members are ``<key>.json``, ``<key>.maps.exr``, ``<key>.rgb.png``
-per sample (and ``<key>.points.npy`` when the sample has model points), all members sorted by name, every header fixed (mtime 0, uid/gid 0, no user/group names, mode 0644),
+per sample (and ``<key>.points.npy`` when the sample has model points), all members sorted by name, every header
+fixed (mtime 0, uid/gid 0, no user/group names, mode 0644),
 so the same samples always give the same bytes (and sha256). It is written to ``<name>.tmp`` and renamed to
 ``<name>`` only when complete: a file named ``*.tar`` is always a complete shard. Reading: :mod:`.reader`.
 """
@@ -52,8 +53,8 @@ def encode_png_rgb(img: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
 
 
 def encode_sample(sample: Sample, half: bool) -> dict[str, bytes]:
-    """A :class:`~.sample.Sample` -> member suffix -> bytes (``json``, ``maps.exr``, ``rgb.png``[, ``points.npy``]); ``half``: coordinate
-    channels as half floats (see :mod:`.exr`)."""
+    """A :class:`~.sample.Sample` -> member suffix -> bytes (``json``, ``maps.exr``, ``rgb.png``[, ``points.npy``]);
+    ``half``: coordinate channels as half floats (see :mod:`.exr`)."""
     meta_json = sample.meta.to_json()
     exr = write_exr(None, sample.channels, meta_json, half=half)  # the same JSON in the EXR header
     out = {cv.MEMBER_JSON: meta_json.encode(), cv.MEMBER_MAPS: exr, cv.MEMBER_RGB: encode_png_rgb(sample.rgb)}

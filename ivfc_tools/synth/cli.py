@@ -5,8 +5,17 @@ from pathlib import Path
 
 import click
 
-from ..cliutil import (Command, OneOf, auto_workers, comma_list_option, emit_summary, output_options,
-                       progress_enabled, resolve_workers, workers_option)
+from ..cliutil import (
+    Command,
+    OneOf,
+    auto_workers,
+    comma_list_option,
+    emit_summary,
+    output_options,
+    progress_enabled,
+    resolve_workers,
+    workers_option,
+)
 from .layouts import LAYOUTS, SCALES
 
 

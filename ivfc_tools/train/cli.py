@@ -9,8 +9,16 @@ from pathlib import Path
 import click
 
 from .. import conventions as cv
-from ..cliutil import (Command, Group, comma_list_option, emit_summary, output_options, progress_enabled,
-                       resolve_workers, workers_option)
+from ..cliutil import (
+    Command,
+    Group,
+    comma_list_option,
+    emit_summary,
+    output_options,
+    progress_enabled,
+    resolve_workers,
+    workers_option,
+)
 from .metrics import DEFAULT_PROTOCOL, PROTOCOLS
 from .model import ORACLES, VARIANTS
 from .trainer import PRESETS
@@ -78,7 +86,8 @@ def train(ctx, shards, out, variant, oracle, preset, epochs, iters, batch_size, 
     if ddp and int(os.environ.get("WORLD_SIZE", "1")) == 1:
         from .distributed import launch_local
         ctx.exit(launch_local(ddp, _command_line(ctx, drop=("ddp",))))
-    from .trainer import TrainConfig, train as run_train
+    from .trainer import TrainConfig
+    from .trainer import train as run_train
     try:
         run = run_train(TrainConfig(shards=shards, out=out, preset=preset, variant=variant, oracle=oracle,
                                     epochs=epochs, iters=iters, batch_size=batch_size, lr=lr,

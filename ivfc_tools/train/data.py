@@ -5,7 +5,8 @@ DataLoader workers by batch) -> members read by offset -> decode (EXR / PNG / JS
 train time) + resize -> colour augmentation -> targets -> collate``.
 
 Crops. A shard sample stores a square crop around the bbox centre of side pad x max(bbox w, h) (``crop.box_xyxy``;
-``ivfc render --pad``, 2.5 by default, holds every DZI crop below) with the maps at ``crop.map_size`` through ``crop.K_map`` and the RGB at ``crop.rgb_size`` through ``crop.K_rgb``.
+``ivfc render --pad``, 2.5 by default, holds every DZI crop below) with the maps at ``crop.map_size`` through
+``crop.K_map`` and the RGB at ``crop.rgb_size`` through ``crop.K_rgb``.
 From it we cut the network's square input crop (centre c, side L in source pixels):
 
 * train: GIVEPose/GDR-Net dynamic zoom-in (DZI, uniform): L = 1.5 max(w, h) (1 + U(-0.25, 0.25)),
@@ -31,8 +32,8 @@ over the training shards (a class absent from them gets the cube's (1, 1, 1)/sqr
 the checkpoint so evaluation uses the training set's table.
 
 2D coordinates. ``coord2d`` = the full source image pixel grid normalized to [-1, 1] (x' = 2 x / W - 1 with
-continuous pixel coordinates, pixel centres at +0.5), sampled at the map_size x map_size crop pixel centres. W, H come from
-the JSON ``image_size`` if present, else the dataset's frame size (640 x 480; Wild6D 480 x 640).
+continuous pixel coordinates, pixel centres at +0.5), sampled at the map_size x map_size crop pixel centres. W, H
+come from the JSON ``image_size`` if present, else the dataset's frame size (640 x 480; Wild6D 480 x 640).
 """
 from __future__ import annotations
 
@@ -48,15 +49,14 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import IterableDataset, get_worker_info
 
-from ..errors import IvfcError
 from .. import conventions as cv
+from ..errors import IvfcError
 from ..shards import ShardError
 from ..shards.reader import decode_members, iter_shard
 from ..shards.sample import SampleMeta
 from .geometry import ego_to_allo
+from .sampling import Entry, EpochPlan, SamplingError, index_shard, parse_mix, parse_sources, read_entry, unit_positions
 from .shardspec import ShardSpecError, expand_braces, fetch, is_remote, split_items
-from .sampling import (Entry, EpochPlan, SamplingError, index_shard, parse_mix, parse_sources, read_entry,
-                       unit_positions)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -268,7 +268,8 @@ def make_sample(dec: dict, input_size: int, train: bool, seed: int, epoch: int,
     K = meta.K
     crop = meta.crop
     # RGB: bilinear, to input_size
-    rgb = _resample(dec["rgb_chw"].float() / 255.0, _crop_grid(center, side, input_size), _affine(crop.K_rgb, K), "bilinear")
+    rgb = _resample(dec["rgb_chw"].float() / 255.0, _crop_grid(center, side, input_size), _affine(crop.K_rgb, K),
+                    "bilinear")
     if train:
         rgb = color_augment(rgb, rng)
     rgb = (rgb - _MEAN) / _STD

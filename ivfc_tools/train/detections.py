@@ -30,8 +30,8 @@ import numpy as np
 import torch
 
 from .. import conventions as cv
-from ..errors import IvfcError
 from ..crop import CropBox, crop_box, crop_nearest
+from ..errors import IvfcError
 from .data import BBOX_PAD, IMAGENET_MEAN, IMAGENET_STD
 from .results import load_pickle
 

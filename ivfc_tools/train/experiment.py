@@ -10,7 +10,6 @@ import json
 from pathlib import Path
 
 from .. import fsutil
-
 from .evaluate import evaluate_checkpoint
 from .report import markdown
 from .trainer import TrainConfig, train

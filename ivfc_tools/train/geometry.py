@@ -100,8 +100,8 @@ def site_decode(site: torch.Tensor, crop_center: torch.Tensor, crop_size: torch.
 def y_rotation(theta: torch.Tensor) -> torch.Tensor:
     """Angles (...,) rad -> rotations about the object y axis (..., 3, 3)."""
     c, s = torch.cos(theta), torch.sin(theta)
-    o, l = torch.zeros_like(c), torch.ones_like(c)
-    return torch.stack((torch.stack((c, o, s), -1), torch.stack((o, l, o), -1), torch.stack((-s, o, c), -1)), -2)
+    o, one = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack((torch.stack((c, o, s), -1), torch.stack((o, one, o), -1), torch.stack((-s, o, c), -1)), -2)
 
 
 def y_rotations(n: int = 360, dtype=torch.float32, device=None) -> torch.Tensor:

@@ -8,8 +8,8 @@ one image's samples may straddle two consecutive shards of a source.
 
 Sources and mix. ``'camera=DIR,real=DIR'`` names training sources (a name may repeat to add shards); a plain
 location list (directories, files, globs, brace patterns, ``pipe:`` commands, URLs: ``data.list_shards``) is one
-source; commas inside ``{...}`` belong to a brace pattern. ``mix = {'camera': 3, 'real': 1}`` sets the share of each source in
-an epoch; without it each source contributes in proportion to its images (every image once per epoch).
+source; commas inside ``{...}`` belong to a brace pattern. ``mix = {'camera': 3, 'real': 1}`` sets the share of each
+source in an epoch; without it each source contributes in proportion to its images (every image once per epoch).
 
 Epochs (train), as GIVEPose trains (``engine/train.py``: an epoch is a list of image indices, CAMERA:Real = 3:1,
 drawn by ``SubsetRandomSampler``; ``datasets/load_data_nocs.py``: one random annotated instance of the image
@@ -63,8 +63,8 @@ class Entry:
 
 def index_shard(path: str) -> list[Entry]:
     """The samples of a shard from its member headers (no member data is read). SamplingError naming the shard
-    if it is unreadable or truncated (a member's data past the end of the file, or a cut-off header), a member is not named ``<key>.<suffix>``, or a sample's members are not
-    consecutive."""
+    if it is unreadable or truncated (a member's data past the end of the file, or a cut-off header), a member is
+    not named ``<key>.<suffix>``, or a sample's members are not consecutive."""
     out: list[Entry] = []
     seen: set[str] = set()
     cur, members = None, []

@@ -26,15 +26,15 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from . import distributed
 from ..errors import IvfcError, one_line
 from ..fsutil import atomic_path, write_text
 from ..safeload import UnsafePickleError
+from . import distributed
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
-from .sampling import parse_sources
 from .losses import compute_losses
 from .model import GIVEPose, ModelConfig
 from .optim import FlatCosine, Ranger
+from .sampling import parse_sources
 from .signals import StopRequest, ignore_in_worker
 
 CHECKPOINT = "checkpoint.pt"

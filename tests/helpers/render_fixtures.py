@@ -15,8 +15,8 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.meshio import normalize_to_nocs
 from ivfc_tools.datasets.base import Frame, Instance
+from ivfc_tools.meshio import normalize_to_nocs
 
 FIXTURE_CATEGORIES = ("bowl", "can", "mug")
 
