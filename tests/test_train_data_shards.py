@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ivfc_tools import conventions as cv
-from ivfc_tools.render.crop import crop_box
+from ivfc_tools.crop import crop_box
 from ivfc_tools.shards.sample import CropMeta, Sample, SampleMeta
 from ivfc_tools.shards.writer import ShardWriter, encode_sample
 
