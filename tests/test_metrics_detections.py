@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from test_train_data_shards import write_shards
 
 from ivfc_tools.cli import main
+from ivfc_tools.datasets.layout import DETECTIONS_SUBDIR, detection_name
 from ivfc_tools.train import detections as D
 from ivfc_tools.train import trainer as T
 from ivfc_tools.train.results import load_results_dir
@@ -28,8 +29,8 @@ def test_eval_crop_is_the_reference_test_crop():
 
 
 def test_detection_names_and_format_errors(tmp_path):
-    assert D.detection_name("real275", "scene_1/0003") == "results_test_scene_1_0003.pkl"
-    assert D.detection_name("camera25", "00012/0003") == "results_val_00012_0003.pkl"
+    assert detection_name("real275", "scene_1/0003") == "results_test_scene_1_0003.pkl"
+    assert detection_name("camera25", "00012/0003") == "results_val_00012_0003.pkl"
     with pytest.raises(D.DetectionError, match="missing detections file"):
         D.read_detections(tmp_path / "nope.pkl", (4, 4))
     bad = tmp_path / "bad.pkl"
@@ -57,10 +58,10 @@ def test_synth_writes_detections_where_givepose_looks(synth_data):
     from ivfc_tools.datasets import open_dataset
     from ivfc_tools.synth.detections import TEST_SPLITS
     frames = list(open_dataset("real275", synth_data, TEST_SPLITS["real275"]).frames())
-    assert [f.name for f in files] == sorted(D.detection_name("real275", fr.frame) for fr in frames)
+    assert [f.name for f in files] == sorted(detection_name("real275", fr.frame) for fr in frames)
     n_gt = n_true = 0
     for fr in frames:
-        d = D.read_detections(folder / D.detection_name("real275", fr.frame), (fr.height, fr.width))
+        d = D.read_detections(folder / detection_name("real275", fr.frame), (fr.height, fr.width))
         n_gt += len(fr.instances)
         for j, cid in enumerate(d["pred_class_ids"]):
             y1, x1, y2, x2 = d["pred_bboxes"][j]
@@ -97,7 +98,7 @@ def test_wild6d_is_evaluated_on_its_annotation_masks(synth_data, run, tmp_path):
 
 def test_eval_on_detections_end_to_end(synth_data, run, tmp_path):
     dets = tmp_path / "dets"
-    shutil.copytree(synth_data / D.DETECTIONS_SUBDIR / "REAL275", dets)
+    shutil.copytree(synth_data / DETECTIONS_SUBDIR / "REAL275", dets)
     # spoil one frame's detections: an unknown class, an empty mask, a degenerate box (all three skipped)
     f = sorted(dets.glob("*.pkl"))[0]
     d = pickle.loads(f.read_bytes())

@@ -15,7 +15,8 @@ import numpy as np
 
 from ..datasets import open_dataset
 from ..datasets.io import read_mask, write_pkl
-from ..train.detections import default_dir, detection_name
+from ..datasets.layout import default_detections_dir as default_dir
+from ..datasets.layout import detection_name
 
 JITTER = 0.1
 MISS = 0.1

@@ -35,25 +35,11 @@ from ..errors import IvfcError
 from .data import BBOX_PAD, IMAGENET_MEAN, IMAGENET_STD
 from .results import load_pickle
 
-DETECTIONS_SUBDIR = "detection_dualposenet/data/segmentation_results"
-DETECTION_FOLDERS = {"real275": "REAL275", "camera25": "CAMERA25"}
-FILE_PREFIX = {"real275": "results_test", "camera25": "results_val", "wild6d": "results_test"}
 SKIP_REASONS = ("no_prior", "empty_mask", "degenerate_box")
 
 
 class DetectionError(IvfcError, ValueError):
     """A detections file that is missing, unreadable or not in the segmentation-results format (names the file)."""
-
-
-def default_dir(dataset: str, root) -> Path | None:
-    """Where GIVEPose's evaluator looks for the detections of ``dataset`` under the dataset root (None: Wild6D,
-    evaluated on its annotation masks)."""
-    return Path(root) / DETECTIONS_SUBDIR / DETECTION_FOLDERS[dataset] if dataset in DETECTION_FOLDERS else None
-
-
-def detection_name(dataset: str, frame: str) -> str:
-    """File name of a frame's detections: 'scene_1/0000' -> 'results_test_scene_1_0000.pkl' (REAL275)."""
-    return f"{FILE_PREFIX[dataset]}_{frame.replace('/', '_')}.pkl"
 
 
 def validate_detections(d, path, image_hw: tuple[int, int]) -> dict:

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from .. import conventions as cv
 from .. import fsutil
+from ..datasets.layout import default_detections_dir, detection_name
 from . import detections as D
 from .data import ShardDataset, collate, is_symmetric
 from .geometry import rotation_error_deg
@@ -205,7 +206,7 @@ def predict_detections(model, ds, det_dir, dataset: str, mean_sizes: dict, devic
         if det_dir is None:
             dets = D.mask_detections(frame)
         else:
-            dets = D.read_detections(Path(det_dir) / D.detection_name(dataset, frame.frame),
+            dets = D.read_detections(Path(det_dir) / detection_name(dataset, frame.frame),
                                      (frame.height, frame.width))
         n_det += len(dets["pred_class_ids"])
         rgb = read_color(frame.color_path)
@@ -237,7 +238,7 @@ def evaluate_detections(checkpoint, dataset: str, root, split: str, out, detecti
         mu = evaluate_detections(checkpoint, dataset, root, split, Path(out) / "untrained", detections, untrained=True,
                                  batch_size=batch_size, device=device, progress=progress, protocol=protocol)
         rows = {"untrained": mu, **(rows or {})}
-    det_dir = Path(detections) if detections else D.default_dir(dataset, root)
+    det_dir = Path(detections) if detections else default_detections_dir(dataset, root)
     if det_dir is not None and not det_dir.is_dir():
         raise D.DetectionError(f"{det_dir}: no detections folder")
     device = pick_device(device)
