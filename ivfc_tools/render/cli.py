@@ -218,31 +218,36 @@ def preview(path, out, n):
 @click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True, help=_BACKEND_HELP)
 @click.option("--ball-radius", type=click.FloatRange(min=1e-3), default=0.5, show_default=True,
               help="Radius of the Ball map's sphere, NOCS units.")
+@workers_option("Processes rendering and encoding the frames", output="the files do not depend on it")
 @_max_skip_opt
 @output_options
 def export(fmt, dataset, root, split, priors, cache_dir, derive, mug_meta, labels_in_mug_frame, out, maps, backend,
-           ball_radius, max_skip_fraction, quiet, as_json):
+           ball_radius, workers, max_skip_fraction, quiet, as_json):
     """Full-frame 8-bit map PNGs where GIVEPose's loader reads them (IVFC/<sub_path>_coor_<idx>.png)."""
+    import numpy as np
+
     from ..prior.store import load_consensus
-    from .export import export_givepose
-    from .maps import MapParams
+    from .export import export_givepose, export_workers
     from .preflight import check_priors_dir, require_instances
     from .split import read_split
-    from .worker import Worker
+    from .worker import prestart
 
     check_priors_dir(priors)
+    workers = resolve_workers(workers)
+    prestart(backend, workers)  # the raycast workers' fork server starts while the split is read
     progress = progress_enabled(quiet)
     frames, reader_skips = read_split(dataset, root, split, out, cache_dir=cache_dir, derive=derive,
                                       mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame,
                                       progress=progress)
     require_instances(frames, reader_skips, derive)
     try:
+        consensus = {}
         for c in sorted({i.category for f in frames for i in f.instances}):
-            load_consensus(Path(priors), c)
-        w = Worker(backend, MapParams(map_size=16), Path(priors))
-        written = export_givepose(frames, root, w, out, maps, ball_radius, progress=progress,
-                                  reader_skipped=reader_skips)
-        w.close()
+            m = load_consensus(Path(priors), c)
+            consensus[c] = (np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces))
+        with export_workers(min(workers, len(frames)), backend, priors, consensus) as w:
+            written = export_givepose(frames, root, w, out, maps, ball_radius, progress=progress,
+                                      reader_skipped=reader_skips)
     except OSError as e:  # prior.store's PriorStoreError is one
         raise click.ClickException(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e)) from None
     emit_summary({"pngs": len(written), "out": str(out)}, f"{len(written)} PNGs under {out}", as_json)

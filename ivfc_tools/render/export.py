@@ -19,7 +19,10 @@ without a model for ``nocs``) fails with an :class:`ExportError` naming the inst
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +30,8 @@ from PIL import Image
 
 from .. import conventions as cv
 from ..errors import IvfcError
-from ..fsutil import atomic_path
+from ..fsutil import write_bytes
+from ..procpool import OrderedWorkers
 from .maps import ball_coords
 
 MAP_DIRS = {"ivfc": "IVFC", "nocs": "NOCS", "ball": "Ball"}
@@ -84,58 +88,132 @@ def missing_labels(frames, reader_skipped=()) -> list[str]:
     return out
 
 
-def _save_png(path: Path, img: np.ndarray) -> None:
+def encode_png(img: np.ndarray) -> bytes:
+    """uint8 (h, w, 3) -> PNG file bytes (zlib level 1: a pure function of the pixels)."""
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def _save_png(path: Path, data: bytes) -> None:
     """Write atomically (no temporary file left if it fails); an OSError names ``path``."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
-            Image.fromarray(img).save(tmp, format="PNG", compress_level=1)
+        write_bytes(path, data)
     except OSError as e:
         raise OSError(e.errno, e.strerror or str(e), str(path)) from None
 
 
+@dataclass(frozen=True)
+class _Job:
+    """What rendering a frame's PNGs needs besides the frame (sent to the worker processes)."""
+    root: str
+    out: str
+    maps: tuple
+    ball_radius: float
+
+
+def frame_missing(worker, frame) -> list[str]:
+    """The instances of ``frame`` that get no NOCS map: no model, or one the backend cannot load (loaded and
+    cached by ``worker``)."""
+    out = []
+    for inst in frame.instances:
+        mk, reason = worker.model_key(inst)
+        if mk is None:
+            out.append(f"{frame.frame} instance {inst.instance_id}: no NOCS map ({reason or 'no instance model'})")
+    return out
+
+
+def render_frame(worker, frame, job: _Job) -> tuple[list[tuple[Path, bytes]] | None, str | None]:
+    """The PNGs of one frame, each a pure function of the frame and its instance: ([(path, PNG bytes)], None),
+    or (None, why a map cannot be rendered). ``worker``'s backend is resized to the frame."""
+    worker.backend.resize(frame.width, frame.height)
+    pngs = []
+    for inst in frame.instances:
+        s, R, t = float(inst.s), np.asarray(inst.R), np.asarray(inst.t).reshape(3)
+        for m in job.maps:
+            if m == "ball":
+                coords, mask = ball_coords(job.ball_radius, s, R, t, frame.K, frame.width, frame.height)
+            else:
+                mk, reason = worker.model_key(inst) if m == "nocs" else worker.consensus_key(inst.category)
+                if mk is None:
+                    return None, f"{frame.frame} instance {inst.instance_id}: cannot render its {m} map ({reason})"
+                _, coords, mask = worker.backend.object_coords(mk, s, R, t, frame.K)
+            pngs.append((export_png_path(job.out, frame, job.root, inst.index, m),
+                         encode_png(encode_givepose(to_nocs_frame(coords, inst), mask))))
+    return pngs, None
+
+
+def _run(worker, kind: str, frame, job: _Job | None):
+    return frame_missing(worker, frame) if kind == "check" else render_frame(worker, frame, job)
+
+
+def _pool_task(task):
+    """A worker process's task ``(kind, frame, job)``: 'check' -> :func:`frame_missing`, 'render' ->
+    :func:`render_frame`."""
+    from .worker import current_worker
+
+    return _run(current_worker(), *task)
+
+
+def _map(worker, tasks):
+    """Results of the tasks in task order: in ``worker``'s processes (an OrderedWorkers) or by ``worker`` here."""
+    if isinstance(worker, OrderedWorkers):
+        return worker.imap(tasks)
+    return (_run(worker, *t) for t in tasks)
+
+
+@contextlib.contextmanager
+def export_workers(n: int, backend: str, priors, consensus: dict | None = None):
+    """What renders the export: ``n`` > 1 worker processes (render.worker.start_workers: forked from a fork server
+    for raycast, spawned for GL backends), else a render.worker.Worker in this process; stopped on exit.
+
+    consensus: category -> (vertices (n, 3) float64, faces (m, 3)) loaded by the caller, else each reads
+    PRIORS/<category>/consensus.obj."""
+    from .maps import MapParams
+    from .worker import Worker, start_workers
+
+    params = MapParams(map_size=16)                    # the backend is resized to each frame
+    if n > 1:
+        pool = start_workers(n, backend, params, Path(priors), consensus or {}, task=_pool_task)
+        try:
+            yield pool
+        finally:
+            pool.terminate()                           # workers write nothing: stopping one mid-frame is safe
+        return
+    worker = Worker(backend, params, Path(priors), consensus)
+    try:
+        yield worker
+    finally:
+        worker.close()
+
+
 def export_givepose(frames, root, worker, out, maps=("ivfc",), ball_radius: float = 0.5, progress: bool = True,
                     reader_skipped=()):
-    """Write the PNGs for every instance of ``frames``; ``worker`` is a render.worker.Worker (backend + mesh cache)
-    whose backend will be resized per frame; ``reader_skipped``: the dataset reader's skips (see
-    :func:`missing_labels`). Returns the written paths; ExportError naming the instances if a label index would
-    get no PNG (checked before anything is written)."""
+    """Write the PNGs for every instance of ``frames``; ``worker``: a render.worker.Worker (its backend is resized
+    per frame) or the worker processes of :func:`export_workers`, which render and encode while this process
+    writes each PNG atomically, in frame order, so the files do not depend on the worker count.
+    ``reader_skipped``: the dataset reader's skips (see :func:`missing_labels`). Returns the written paths;
+    ExportError naming the instances if a label index would get no PNG (checked before anything is written),
+    or naming the instance whose map cannot be rendered."""
     from tqdm import tqdm
 
     missing = missing_labels(frames, reader_skipped)
     if "nocs" in maps:
-        for f in frames:
-            for inst in f.instances:
-                mk, reason = worker.model_key(inst)
-                if mk is None:
-                    missing.append(f"{f.frame} instance {inst.instance_id}: no NOCS map "
-                                   f"({reason or 'no instance model'})")
+        missing += [m for res in _map(worker, [("check", f, None) for f in frames]) for m in res]
     if missing:
         more = f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
         raise ExportError(f"{len(missing)} label index(es) would have no PNG, which GIVEPose's loader asserts: "
                           + "; ".join(missing[:5]) + more)
+    job = _Job(str(root), str(out), tuple(maps), float(ball_radius))
     written = []
     n = sum(len(f.instances) for f in frames)
     with tqdm(total=n, unit="inst", desc="export givepose", disable=not progress) as bar:
-        _export_frames(frames, root, worker, out, maps, ball_radius, bar, written)
+        for f, (pngs, err) in zip(frames, _map(worker, [("render", f, job) for f in frames])):
+            if err is not None:
+                raise ExportError(err)
+            for path, data in pngs:
+                _save_png(path, data)
+                written.append(path)
+            bar.update(len(f.instances))
     return written
-
-
-def _export_frames(frames, root, worker, out, maps, ball_radius, bar, written: list) -> None:
-    for f in frames:
-        worker.backend.resize(f.width, f.height)
-        for inst in f.instances:
-            bar.update(1)
-            s, R, t = float(inst.s), np.asarray(inst.R), np.asarray(inst.t).reshape(3)
-            for m in maps:
-                if m == "ball":
-                    coords, mask = ball_coords(ball_radius, s, R, t, f.K, f.width, f.height)
-                else:
-                    mk, reason = worker.model_key(inst) if m == "nocs" else worker.consensus_key(inst.category)
-                    if mk is None:
-                        raise ExportError(f"{f.frame} instance {inst.instance_id}: cannot render its {m} map "
-                                          f"({reason})")
-                    _, coords, mask = worker.backend.object_coords(mk, s, R, t, f.K)
-                p = export_png_path(out, f, root, inst.index, m)
-                _save_png(p, encode_givepose(to_nocs_frame(coords, inst), mask))
-                written.append(p)

@@ -145,6 +145,12 @@ def _init_worker(backend: str, params: MapParams, priors: str, consensus: dict, 
     _WORKER, _TIMED = Worker(backend, params, Path(priors), consensus), timed
 
 
+def current_worker() -> Worker:
+    """This worker process's :class:`Worker` (made by the pool's initializer), for task functions other than the
+    render loop's (``start_workers(task=...)``)."""
+    return _WORKER
+
+
 def _run_task(task) -> tuple[list[tuple], dict | None]:
     """One frame's results and, in a timed run, its stage totals (StageClock.totals)."""
     frame, items = task
@@ -186,9 +192,10 @@ def prestart(backend: str, workers: int) -> None:
 
 
 def start_workers(n: int, backend: str, params: MapParams, priors: Path, consensus: dict,
-                  timed: bool = False) -> OrderedWorkers:
+                  timed: bool = False, task=_run_task) -> OrderedWorkers:
     """n worker processes, each with a :class:`Worker` holding the consensus meshes loaded here; ``timed``: each
-    result comes with its frame's stage totals.
+    result comes with its frame's stage totals. ``task``: the module-level function run per task (default: one
+    frame's render results; another reaches the process's Worker through :func:`current_worker`).
 
     raycast: forked from a fork server (a clean process that imported open3d & co once, :func:`prestart`):
     ready at once, and safe whatever threads this process has started (forking this process itself deadlocks
@@ -198,5 +205,5 @@ def start_workers(n: int, backend: str, params: MapParams, priors: Path, consens
     with _WorkerEnv():
         if backend == "raycast":
             prestart(backend, n)
-            return OrderedWorkers(n, "forkserver", _init_worker, args, _run_task)
-        return OrderedWorkers(n, "spawn", _init_worker, args, _run_task)
+            return OrderedWorkers(n, "forkserver", _init_worker, args, task)
+        return OrderedWorkers(n, "spawn", _init_worker, args, task)
