@@ -16,6 +16,10 @@ c = c' / s0 - T0 before encoding, whatever frame the labels were read in.
 Completeness. The loader picks a random label index of the frame and asserts its PNG exists, so an export that
 would leave a label index of an exported frame without its PNG (an instance the dataset reader dropped, or one
 without a model for ``nocs``) fails with an :class:`ExportError` naming the instances, before writing anything.
+
+Workers. Frames are rendered and PNG-encoded by a render.worker.Worker in this process or by worker processes
+(:func:`export_workers`), which also load and check the NOCS models; this process writes every PNG atomically in
+frame order, so the files do not depend on the worker count and a stopped worker leaves no partial file.
 """
 from __future__ import annotations
 
