@@ -97,7 +97,7 @@ def test_built_consensus_is_watertight_and_manifold(flat_meshes, tmp_path, metho
     # bottle (watertight, mean distance 0.13 to the points); 1024 points, the default, give 0.015
     n_points = "1024" if recon == "pymeshlab" else "256"
     args = ["--meshes", str(flat_meshes), "--layout", "flat", "--categories", "bottle", "--method", method,
-            "--points", n_points, "--grid", "0.008", "--recon", recon, "--out", str(out)]
+            "--points", n_points, "--grid", "0.008", "--recon", recon, "--allow-topology", "--out", str(out)]
     args += ["--epochs", "40", "--ae-width", "0.125", "--ae-lr", "1e-3"] if method == "spd-ae" else ["--epochs", "60"]
     r = CliRunner().invoke(build_prior, args)
     assert r.exit_code == 0, r.output

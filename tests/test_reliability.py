@@ -53,11 +53,9 @@ def test_every_mask_unreadable_fails_and_says_so(ds, base, tmp_path):
     for m in (ds / "Real" / "train").rglob("*_mask.png"):
         m.write_bytes(b"not a png")
     out = tmp_path / "out"
-    err = fails_with_one_line(_render_args(ds, base[1], out), out / "manifest.json", "no instance could be rendered",
-                              "_mask.png")
-    man = json.loads((out / "manifest.json").read_text())
-    assert man["totals"]["samples"] == 0 and man["failed"] in err
-    assert all(s["kind"] != "error" or "_mask.png" in s["path"] for s in man["reader_skipped"])
+    # the split yields no instance at all: refused after reading, before anything is written
+    fails_with_one_line(_render_args(ds, base[1], out), "no instance to render", "6 error", "_mask.png")
+    assert not (out / "manifest.json").exists() and not list(out.glob("*.tar"))
 
 
 def test_skips_counted_by_class_and_limited(ds, base, tmp_path):
@@ -77,16 +75,22 @@ def test_skips_counted_by_class_and_limited(ds, base, tmp_path):
     assert man2["failed"] is None and man2["totals"]["samples"] == 12
 
 
-def test_export_records_its_skips(ds, base, tmp_path):
-    (ds / "obj_models" / "real_train" / "mug_blue.obj").write_text("garbage\n")
+def test_export_fails_before_writing_when_a_label_index_would_get_no_png(ds, base, tmp_path):
+    """GIVEPose's loader asserts every label index has its PNG: a broken model (no NOCS map for its instances)
+    stops the export before anything is written, naming the instance and the model; the train split's instance
+    that SPD's depth filter drops (it is in the labels) is named too."""
+    (ds / "obj_models" / "real_test" / "mug_white.obj").write_text("garbage\n")
     out = tmp_path / "gp"
-    args = ["export", "--dataset", "real275", "--root", ds, "--split", "train", "--priors", base[1], "--out", out,
+    args = ["export", "--dataset", "real275", "--root", ds, "--split", "test", "--priors", base[1], "--out", out,
             "--maps", "nocs"]
-    fails_with_one_line(args, out / "export.json", "inputs broken")
-    rec = json.loads((out / "export.json").read_text())
-    assert rec["planned"] == 14 and rec["pngs"] == 14 - len(rec["skipped"]) and len(rec["skipped"]) >= 1
-    assert all("mug_blue.obj" in s["reason"] for s in rec["skipped"])
-    assert {s["kind"] for s in rec["reader_skipped"]} == {"filter"}
+    fails_with_one_line(args, "would have no PNG", "mug_white.obj")
+    assert not out.exists() or not list(out.rglob("*.png"))
+    args[args.index("test")] = "train"
+    fails_with_one_line(args, "would have no PNG", "14 pixels with valid depth")
+    ok = tmp_path / "gp_ok"
+    _ok(["export", "--dataset", "real275", "--root", base[0], "--split", "test", "--priors", base[1], "--out", ok])
+    rec = json.loads((ok / "export.json").read_text())
+    assert rec["planned"] == rec["pngs"] == 5 and rec["skipped"] == [] and rec["failed"] is None
 
 
 def test_datasets_check_loads_the_models(ds):
@@ -158,7 +162,7 @@ def test_huge_map_size_is_one_line(base, tmp_path):
     root, priors, _ = base
     args = _render_args(root, priors, tmp_path / "o")
     args[args.index("--map-size") + 1] = "100000"
-    fails_with_one_line(args, "out of memory", "--map-size 100000")
+    fails_with_one_line(args, "--map-size", "100000")  # refused before any buffer is allocated
 
 
 # ------------------------------------------------------------------------------------------ priors
@@ -411,7 +415,7 @@ def test_export_and_build_prior_on_a_full_disk(base, tmp_path):
         if full is None:
             pytest.skip("cannot mount a tmpfs here")
         out = full / "gp"
-        fails_with_one_line(["export", "--dataset", "real275", "--root", root, "--split", "train", "--priors",
+        fails_with_one_line(["export", "--dataset", "real275", "--root", root, "--split", "test", "--priors",
                              priors, "--out", out], out, ".png: No space left on device")
         assert list(out.rglob("*.png")) and not list(out.rglob("*.tmp"))   # whole PNGs only
     with small_tmpfs(tmp_path / "full2", size="200k") as full:

@@ -181,7 +181,7 @@ def test_bad_inputs(data, tmp_path, monkeypatch):
 
     def addfile(self, *a, **k):
         calls["n"] += 1
-        if calls["n"] == 16:  # 3 members per sample, 4 samples per shard: inside shard 1
+        if calls["n"] == 18:  # 4 members per sample (json, maps.exr, points.npy, rgb.png), 4 per shard: shard 1
             raise OSError(errno.ENOSPC, "No space left on device")
         return real_addfile(self, *a, **k)
 

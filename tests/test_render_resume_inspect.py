@@ -53,7 +53,7 @@ def test_inspect_mismatch_exits_nonzero_naming_the_shard(render_run, tmp_path):
     assert r.exit_code == 1, r.output
     r = CliRunner().invoke(inspect, [str(out), "--json"])
     rep, end = json.JSONDecoder().raw_decode(r.output)     # the report, then the one-line error
-    assert r.exit_code == 1 and "do not match the manifest" in r.output[end:]
+    assert r.exit_code == 1 and name in r.output[end:] and "differs from" in r.output[end:]
     assert [s["name"] for s in rep["shards"] if s["matches_manifest"] is False] == [name]
 
 

@@ -18,7 +18,7 @@ def shards(tmp_path_factory):
 @pytest.mark.parametrize("args,message", [
     ([], "exactly one of --checkpoint"),
     (["--checkpoint", "{ckpt}", "--results", "{res}"], "exactly one of --checkpoint"),
-    (["--checkpoint", "{ckpt}"], "--checkpoint needs --shards"),
+    (["--checkpoint", "{ckpt}"], "--checkpoint needs either --shards"),
 ])
 def test_eval_usage_errors(tmp_path, args, message):
     (tmp_path / "ck").mkdir()

@@ -61,8 +61,8 @@ def assert_same_run(a_run, b_run):
                 assert torch.equal(fa[k], fb[k]), f"{part}{k} differs"
             else:
                 assert fa[k] == fb[k], f"{part}{k}: {fa[k]} != {fb[k]}"
-    assert len(_flat(a["optimizer"]["slow"])) == len(a["model"]) - sum("running" in k or "num_batches" in k
-                                                                       for k in a["model"])
+    n_slow = sum("slow_buffer" in st for st in a["optimizer"]["state"].values())  # Ranger's Lookahead weights
+    assert n_slow == len(a["model"]) - sum("running" in k or "num_batches" in k for k in a["model"])
     la, lb = T.read_log(a_run), T.read_log(b_run)
     assert [r["iter"] for r in lb] == list(range(1, TOTAL + 1))
     for ra, rb in zip(la, lb):

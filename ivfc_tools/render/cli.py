@@ -13,6 +13,7 @@ from ..cliutil import (
     cache_dir_option,
     comma_list_option,
     emit_summary,
+    note,
     output_options,
     progress_enabled,
     resolve_workers,
@@ -98,9 +99,9 @@ _dataset_opts_optional = [
               help="Output folder of the shards and manifest.json (outside the dataset root) [required].")
 @click.option("--backend", type=click.Choice(BACKENDS), default="raycast", show_default=True, help=_BACKEND_HELP)
 @workers_option("Processes reading the split and rendering")
-@click.option("--map-size", type=click.IntRange(8), default=128, show_default=True,
+@click.option("--map-size", type=click.IntRange(8, 4096), default=128, show_default=True,
               help="Side of the square NOCS / IVFC / Ball maps, px.")
-@click.option("--rgb-size", type=click.IntRange(8), default=576, show_default=True,
+@click.option("--rgb-size", type=click.IntRange(8, 8192), default=576, show_default=True,
               help="Side of the stored RGB crop, px; 576 at --pad 2.5 is never upsampled to a 256 px DZI input.")
 @click.option("--pad", type=click.FloatRange(min=0.1), default=2.5, show_default=True,
               help="Crop side = pad x max(box w, h) around the box centre; >= 2.375 holds every DZI crop "
@@ -154,7 +155,8 @@ def render(ctx, dataset, root, split, priors, cache_dir, derive, mug_meta, label
         path, n = plan_split(dataset, root, split, priors, out, **kw)
         emit_summary({"plan": str(path), "instances": n}, f"plan of {n} instances -> {path}", as_json)
         return
-    res = render_split(dataset, root, split, priors, out, ray_address=ray_address, **kw)
+    res = render_split(dataset, root, split, priors, out, ray_address=ray_address,
+                       log=lambda msg: note(msg, quiet), **kw)
     summary = {"samples": res.samples, "shards_rendered": res.shards_rendered, "shards_kept": res.shards_kept,
                "skipped": len(res.skipped), "seconds": round(res.seconds, 3),
                "instances_per_s": round(res.rate, 2), "manifest": res.manifest_path, "out": str(out)}

@@ -39,7 +39,7 @@ def read_split(dataset: str, root, split: str, out, *, cache_dir=None, derive: b
 
 def _prepare(dataset, root, split, priors, out, plan, *, cache_dir, derive, mug_meta, labels_in_mug_frame, backend,
              workers, map_size, rgb_size, pad, ball_radius, half, shard_size, num_shards, shard_index, resume,
-             verify, executor, max_skip_fraction, progress):
+             verify, executor, max_skip_fraction, progress, log=None):
     """(frames, RenderConfig): the priors checked, then the split read (only this partition's frames if ``plan``)."""
     check_priors_dir(priors)
     names = None
@@ -51,6 +51,9 @@ def _prepare(dataset, root, split, priors, out, plan, *, cache_dir, derive, mug_
     frames, reader_skips = read_split(dataset, root, split, out, cache_dir=cache_dir, derive=derive,
                                       mug_meta=mug_meta, labels_in_mug_frame=labels_in_mug_frame, names=names,
                                       verify=verify, workers=loaders, progress=progress)
+    if plan is not None and log is not None:
+        n_all = len({name for sh in plan["shards"] for name, _ in sh["frames"]})
+        log(f"plan.json: read {len(names)} of {n_all} planned frames (shards {shard_index} mod {num_shards})")
     require_instances(frames, reader_skips, derive)
     cfg = RenderConfig(dataset=dataset, split=split, root=str(root), priors=Path(priors), out=Path(out),
                        backend=backend, workers=workers,
@@ -66,7 +69,8 @@ _DEFAULTS = dict(cache_dir=None, derive=False, mug_meta=None, labels_in_mug_fram
                  max_skip_fraction=DEFAULT_MAX_SKIP_FRACTION, progress=False)
 
 
-def render_split(dataset: str, root, split: str, priors, out, *, ray_address=None, **options) -> RenderResult:
+def render_split(dataset: str, root, split: str, priors, out, *, ray_address=None, log=None,
+                 **options) -> RenderResult:
     """Render NOCS / IVFC / Ball maps of every instance of ``split`` of ``dataset`` ('real275' | 'camera25' |
     'wild6d') under ``root`` into ``out/<dataset>-<split>-%06d.tar`` shards and ``out/manifest.json``, as
     ``ivfc render`` with the same options does (the same bytes for any ``workers`` or executor).
@@ -75,13 +79,14 @@ def render_split(dataset: str, root, split: str, priors, out, *, ray_address=Non
     options : as the CLI's (defaults in ``_DEFAULTS``): ``map_size`` / ``rgb_size`` px, crop side = ``pad`` x
               max(box w, h), ``ball_radius`` NOCS units, ``workers``, ``num_shards`` / ``shard_index``
               (partitions; an ``out/plan.json`` from :func:`plan_split` limits reading to this partition's
-              frames), ``executor`` 'local' | 'ray' (one Ray task per shard, joining ``ray_address``)
+              frames), ``executor`` 'local' | 'ray' (one Ray task per shard, joining ``ray_address``);
+    log     : callable(str) for progress notes (the frames a partition reads), e.g. ``print``
     Raises RenderError (a wrong priors folder, a split with no instance at all, e.g. unlabelled without
     ``derive``) or DatasetError, each one line naming the file; returns the :class:`RenderResult`.
     """
     opts = {**_DEFAULTS, **options}
     plan = read_plan(Path(out))
-    frames, cfg = _prepare(dataset, root, split, priors, out, plan, **opts)
+    frames, cfg = _prepare(dataset, root, split, priors, out, plan, log=log, **opts)
     run_exec = None
     if opts["executor"] == "ray":
         from .ray_executor import RayExecutor
