@@ -47,10 +47,8 @@ def plan(out: Path, scale: str, seed: int, iters: int | None) -> list[Step]:
     steps = [
         Step("synth", ["synth", "--out", str(data), "--scale", scale, "--seed", str(seed),
                        "--layouts", "real275,camera25"], data),
-        # --allow-topology: SPD's camera prior has no closing radius whose mesh has genus 0 and stays within the
-        # tolerance (README, build-prior); the demo accepts it with a warning rather than stopping
         Step("build-prior", ["build-prior", "--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS),
-                             "--allow-topology", "--out", str(priors)], priors),
+                             "--out", str(priors)], priors),
     ]
     for dataset, split in (("real275", "train"), ("camera25", "train"), ("real275", "test")):
         steps.append(Step(f"render-{dataset}-{split}",

@@ -109,16 +109,13 @@ def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
 
 @pytest.fixture(scope="module")
 def spd_priors(tmp_path_factory):
-    """All six import-spd consensus meshes, built once through the CLI (the acceptance command)."""
+    """All six import-spd consensus meshes, built once through the CLI (the acceptance command: exit 0)."""
     out = tmp_path_factory.mktemp("spd") / "P"
-    res = CliRunner().invoke(build_prior, ["--method", "import-spd", "--spd-file", SPD, "--out", str(out),
-                                           "--allow-topology"])
+    res = CliRunner().invoke(build_prior, ["--method", "import-spd", "--spd-file", SPD, "--out", str(out)])
     assert res.exit_code == 0, res.output
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="camera: genus 0 only at closing radii >= 0.04 whose mesh is 0.015 from the "
-                   "points; radii <= 0.025 follow the points (mean 0.007) with genus 15")
 def test_import_spd_all_six_pass_the_check(spd_priors):
     man = store.load_manifest(spd_priors)
     assert {c: man["categories"][c]["failures"] for c in ALL} == {c: [] for c in ALL}

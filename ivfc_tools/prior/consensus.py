@@ -81,6 +81,53 @@ def is_manifold(mesh: trimesh.Trimesh) -> bool:
     return bool(n_fans == len(np.unique(f)))
 
 
+def _finish(mesh: trimesh.Trimesh, pts: np.ndarray, category, info: dict, max_faces: int, recon: str, taubin: int,
+            max_dist: float):
+    """Decimate, smooth and orient one candidate mesh and check it: (mesh, info, ranking key, failures)."""
+    from . import topology
+
+    mesh = decimate(mesh, max_faces, recon)
+    if taubin:
+        trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=0.53, iterations=taubin)
+    if mesh.volume < 0:
+        mesh.invert()
+    mesh = trimesh.Trimesh(np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+                           np.ascontiguousarray(mesh.faces, dtype=np.int64), process=False)
+    ok = bool(mesh.is_watertight and is_manifold(mesh))
+    topo = topology.genus(mesh)
+    fid = topology.fidelity(mesh, pts, tol=max_dist)
+    fails = ([] if ok else ["not a closed manifold"]) + topology.check(category, topo, fid, tol=max_dist)
+    dist = fid["prior_to_mesh_mean"]
+    info["prior_to_mesh_mean"] = dist
+    topo_ok = ok and not any(x.startswith(("genus", "components")) for x in fails)
+    tol_ok = ok and not any(x.startswith(("prior->mesh", f"{fid['prior_within_tol']:.1%}")) for x in fails)
+    exp = topology.EXPECTED_TOPOLOGY.get(category, {}).get("genus")
+    off = abs(topo["genus"] - exp) if exp is not None else 0
+    key = (ok, tol_ok, topo_ok, -off, -dist if ok else 0.0)
+    summary = {"closing_radius": info["closing_radius"], "genus": topo["genus"], "components": topo["components"],
+               "prior_to_mesh_mean": round(dist, 6), "failures": fails}
+    if "thinned_to" in info:
+        summary["thinned_to"] = info["thinned_to"]
+    return mesh, info, key, summary
+
+
+def thinned_solid(pts: np.ndarray, r_outer: float, r_inner: float, delta: float, grid: float):
+    """The solid of closing radius ``r_outer`` shrunk toward the one of ``r_inner`` by removing simple voxels
+    only (:func:`ivfc_tools.prior.thinning.thin`): the outer solid's topology, the inner one's fit wherever
+    that topology allows. Returns (mesh projected onto the inner field's surface, info)."""
+    from . import solid, surface, thinning
+
+    pad = max(r_outer, r_inner) + 4 * grid
+    outer = solid.closing_field(pts, r=r_outer, delta=delta, h=grid, pad=pad)
+    inner = solid.closing_field(pts, r=r_inner, delta=delta, h=grid, pad=pad)
+    w, info = surface.solid_voxels(outer, pts)
+    fi = np.pad(inner.f, 1, mode="edge")
+    th, removed = thinning.thin(w, fi < 0, priority=fi)
+    mesh = surface.voxel_surface(inner, th)
+    info.update(voxel_faces=int(len(mesh.faces)), thinned_to=r_inner, voxels_thinned=int(removed))
+    return mesh, info
+
+
 def build_consensus(points: np.ndarray, recon: str = "open3d", category: str | None = None, radii=CLOSING_RADII,
                     delta: float = 0.0045, grid: float = 0.004, taubin: int = 5, max_dist: float = 0.01,
                     max_faces: int = 60000) -> tuple[trimesh.Trimesh, dict]:
@@ -90,45 +137,40 @@ def build_consensus(points: np.ndarray, recon: str = "open3d", category: str | N
     ``grid``) -> its boundary surface (:func:`ivfc_tools.prior.surface.extract`) -> quadric decimation to
     <= ``max_faces`` (``recon``) -> ``taubin`` Taubin smoothing iterations. The first r whose mesh is
     watertight, manifold and passes :func:`ivfc_tools.prior.topology.check` for ``category`` (tolerance
-    ``max_dist``) wins; otherwise the closed one within the tolerances, then the one with the expected
-    topology or the genus nearest to it, then the one with the smallest mean distance. The info dict holds
-    every attempt's topology and failures (``attempts``).
+    ``max_dist``) wins. If none does, the solid of the smallest r with the expected topology is thinned
+    toward the solid of the smallest r (:func:`thinned_solid`) and that mesh is checked too. Otherwise the
+    closed one within the tolerances wins, then the one with the expected topology or the genus nearest to
+    it, then the one with the smallest mean distance. The info dict holds every attempt's topology and
+    failures (``attempts``).
     """
     if recon not in RECONSTRUCTORS:
         raise ValueError(f"unknown reconstructor {recon!r} (expected one of {', '.join(RECONSTRUCTORS)})")
-    from . import solid, surface, topology
+    from . import solid, surface
 
     pts = np.asarray(points, dtype=np.float64)
     best = None
     attempts = []
+    params = dict(max_faces=max_faces, recon=recon, skin=delta, grid=grid, taubin_iterations=taubin)
     for attempt, r in enumerate(radii):
         field = solid.closing_field(pts, r=r, delta=delta, h=grid)
         mesh, info = surface.extract(field, pts)
-        mesh = decimate(mesh, max_faces, recon)
-        if taubin:
-            trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=0.53, iterations=taubin)
-        if mesh.volume < 0:
-            mesh.invert()
-        mesh = trimesh.Trimesh(np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-                               np.ascontiguousarray(mesh.faces, dtype=np.int64), process=False)
-        info.update(max_faces=max_faces, recon=recon, closing_radius=r, skin=delta, grid=grid,
-                    taubin_iterations=taubin, attempt=attempt)
-        ok = bool(mesh.is_watertight and is_manifold(mesh))
-        topo = topology.genus(mesh)
-        fid = topology.fidelity(mesh, pts, tol=max_dist)
-        fails = ([] if ok else ["not a closed manifold"]) + topology.check(category, topo, fid, tol=max_dist)
-        dist = fid["prior_to_mesh_mean"]
-        info["prior_to_mesh_mean"] = dist
-        attempts.append({"closing_radius": r, "genus": topo["genus"], "components": topo["components"],
-                         "prior_to_mesh_mean": round(dist, 6), "failures": fails})
-        topo_ok = ok and not any(x.startswith(("genus", "components")) for x in fails)
-        tol_ok = ok and not any(x.startswith(("prior->mesh", f"{fid['prior_within_tol']:.1%}")) for x in fails)
-        exp = topology.EXPECTED_TOPOLOGY.get(category, {}).get("genus")
-        off = abs(topo["genus"] - exp) if exp is not None else 0
-        key = (ok, tol_ok, topo_ok, -off, -dist if ok else 0.0)
+        info.update(params, closing_radius=r, attempt=attempt)
+        mesh, info, key, summary = _finish(mesh, pts, category, info, max_faces, recon, taubin, max_dist)
+        attempts.append(summary)
         if best is None or key > best[0]:
             best = (key, mesh, info)
-        if not fails:
+        if not summary["failures"]:
             break
+    if attempts[-1]["failures"]:
+        topo_ok = [a["closing_radius"] for a in attempts
+                   if not any(x.startswith(("genus", "components", "not a closed")) for x in a["failures"])]
+        r_in = min(radii)
+        if topo_ok and min(topo_ok) > r_in:
+            mesh, info = thinned_solid(pts, min(topo_ok), r_in, delta, grid)
+            info.update(params, closing_radius=min(topo_ok), attempt=len(attempts))
+            mesh, info, key, summary = _finish(mesh, pts, category, info, max_faces, recon, taubin, max_dist)
+            attempts.append(summary)
+            if key > best[0]:
+                best = (key, mesh, info)
     best[2]["attempts"] = attempts
     return best[1], best[2]

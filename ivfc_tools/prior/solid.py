@@ -112,10 +112,11 @@ def disc_distance(points, normals, radii, lo: np.ndarray, shape, h: float, band:
 
 
 def closing_field(points: np.ndarray, r: float = 0.03, delta: float = 0.0045, h: float = 0.004,
-                  smooth: int = 2) -> SolidField:
-    """Signed field of the closed solid of ``points`` (see the module docstring); ``smooth`` denoising passes."""
+                  smooth: int = 2, pad: float | None = None) -> SolidField:
+    """Signed field of the closed solid of ``points`` (see the module docstring); ``smooth`` denoising passes.
+    The grid spans the points' bounding box plus ``pad`` (default ``r + 4 h``, at least that) on every side."""
     p = denoise(points, iterations=smooth) if smooth else np.asarray(points, dtype=np.float64)
-    pad = r + 4 * h
+    pad = max(r + 4 * h, pad or 0.0)
     lo = p.min(0) - pad
     shape = tuple(int(n) for n in np.ceil((p.max(0) + pad - lo) / h).astype(int) + 1)
     band = r + 3 * h

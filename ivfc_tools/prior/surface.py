@@ -159,25 +159,38 @@ def project(field, vertices: np.ndarray, grads, iterations: int = 3, max_step: f
     return x
 
 
-def extract(field, points: np.ndarray | None = None, closing: int = 1, smooth: int = 10):
-    """Closed manifold Trimesh (NOCS) of the solid {f < 0} of a :class:`~ivfc_tools.prior.solid.SolidField`:
-    cleaned and well-composed voxels -> boundary squares -> ``smooth`` Taubin iterations -> projection onto
-    f = 0. Also returns an info dict: voxels added by the cleaning and the repair, components dropped
-    (with the share of ``points`` (n, 3) in them)."""
-    import trimesh
-
+def solid_voxels(field, points: np.ndarray | None = None, closing: int = 1):
+    """Cleaned, well-composed voxels of the solid {f < 0} of a :class:`~ivfc_tools.prior.solid.SolidField`,
+    on the field's grid padded by one voxel, and an info dict: voxels added by the cleaning and the repair,
+    components dropped (with the share of ``points`` (n, 3) in them)."""
     b0 = field.f < 0
     pv = None
     if points is not None:
         pv = np.clip(np.rint((np.asarray(points) - field.lo) / field.h).astype(np.int64), 0, np.array(b0.shape) - 1)
     b, dropped = clean_solid(b0, closing, pv)
     w = make_well_composed(b, np.pad(field.f, 1, mode="edge"))
+    return w, {"voxels_added": int(w.sum()) - int(b0.sum()), "components_dropped": dropped}
+
+
+def voxel_surface(field, w: np.ndarray, smooth: int = 10):
+    """Closed manifold Trimesh (NOCS) of well-composed voxels ``w`` (the field's grid padded by one voxel):
+    boundary squares -> ``smooth`` Taubin iterations -> projection onto the field's f = 0."""
+    import trimesh
+
     corner, faces = boundary_mesh(w)
     v = field.lo + (corner - 1.5) * field.h  # padded voxel index i is field index i - 1; corners at -0.5
     mesh = trimesh.Trimesh(v, faces, process=False)
     if smooth:
         trimesh.smoothing.filter_taubin(mesh, lamb=0.5, nu=0.53, iterations=smooth)
     v = project(field, np.asarray(mesh.vertices), np.gradient(field.f, field.h))
-    info = {"voxels_added": int(w.sum()) - int(b0.sum()), "components_dropped": dropped,
-            "voxel_faces": int(len(faces))}
-    return trimesh.Trimesh(v, faces, process=False), info
+    return trimesh.Trimesh(v, faces, process=False)
+
+
+def extract(field, points: np.ndarray | None = None, closing: int = 1, smooth: int = 10):
+    """Closed manifold Trimesh (NOCS) of the solid {f < 0} of a :class:`~ivfc_tools.prior.solid.SolidField`
+    (:func:`solid_voxels` -> :func:`voxel_surface`) and the info dict of :func:`solid_voxels` plus the number
+    of voxel faces."""
+    w, info = solid_voxels(field, points, closing)
+    mesh = voxel_surface(field, w, smooth)
+    info["voxel_faces"] = int(len(mesh.faces))
+    return mesh, info
