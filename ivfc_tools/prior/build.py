@@ -28,7 +28,7 @@ from ..extras import available, ensure
 from ..conventions import CATEGORIES
 from ..fsutil import atomic_path, file_sha256, package_versions, write_text
 from ..meshio import farthest_point_sampling, write_obj
-from . import chamfer, consensus, loading, report, topology
+from . import chamfer, consensus, loading, report, sanity, topology
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
 MUG_FRAMES = ("nocs", "spd")
@@ -132,6 +132,16 @@ def _swap_in(tmp: Path, final: Path) -> None:
         shutil.rmtree(old)
 
 
+def check_in_nocs(priors: dict[str, np.ndarray], bound: float = sanity.MAX_COORD) -> None:
+    """BuildError naming the first category whose prior (n, 3) reaches beyond ``bound`` (far outside the NOCS
+    cube [-0.5, 0.5]^3: built from unnormalized models, whose consensus grid would not fit in memory)."""
+    for c in sorted(priors):
+        m = float(np.abs(priors[c]).max())
+        if not m <= bound:
+            raise BuildError(f"{c}: prior reaches |coordinate| {m:.4g}, far outside the NOCS cube [-0.5, 0.5]^3 "
+                             "(unnormalized input models? see the scale warnings; --layout flat normalizes at load)")
+
+
 def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: dict, grid: float, recon: str,
                    seed: int) -> dict:
     """Consensus + all files of one category; returns its report dict."""
@@ -159,8 +169,12 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                  spd_file=None, n_points: int = 1024, grid: float = 0.004, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
                  ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
-                 ae_width: float = 1.0, allow_topology: bool = False, category_map=None) -> dict:
+                 ae_width: float = 1.0, allow_topology: bool = False, category_map=None,
+                 strict: bool = False, dataset_root=None) -> dict:
     """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written).
+
+    Input models of implausible scale or orientation (:mod:`ivfc_tools.prior.sanity`) are listed in the
+    manifest (``inputs.meshes.warnings``) and the reports; ``strict`` makes the first one a BuildError.
 
     Raises :class:`PriorCheckError` after writing every category (and the manifest) when a consensus mesh fails
     :func:`ivfc_tools.prior.topology.check` (unless ``allow_topology``: the failures stay in the reports) or a
@@ -192,19 +206,30 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         meshes = Path(meshes)
         if not meshes.is_dir():
             raise BuildError(f"{meshes}: --meshes is not a directory")
+        if dataset_root is not None and layout not in ("nocs-real", "auto"):
+            raise BuildError(f"--dataset-root applies to --layout nocs-real (not {layout})")
         try:
-            cmap = loading.load_category_map(category_map) if category_map else None
+            cmap = loading.load_category_map(category_map) if category_map else {}
+            meta, conflicts, n_meta = loading.meta_category_map(dataset_root) if dataset_root else ({}, [], 0)
         except ValueError as e:
             raise BuildError(str(e)) from None
+        unknown = {c["model"]: c["reason"] for c in conflicts}
         unassigned: list = []
-        resolved, found = loading.discover(meshes, layout, categories, cmap, unassigned)
+        resolved, found = loading.discover(meshes, layout, categories, {**meta, **cmap}, unassigned, unknown)
         inputs["meshes"] = {"dir": str(meshes), "layout": resolved, "unassigned": unassigned,
                             **({"category_map": {"path": str(category_map), "sha256": file_sha256(category_map)}}
-                               if category_map else {})}
+                               if category_map else {}),
+                            **({"dataset_root": {"path": str(dataset_root), "meta_files": n_meta,
+                                                 "models": len(meta), "conflicts": conflicts}}
+                               if dataset_root else {})}
         for c in tqdm(categories, desc="load meshes", disable=not progress, unit="category"):
             clouds[c] = loading.load_category(c, found[c], meshes, seed=seed, n_points=n_points)
         inputs["meshes"]["files"] = {c: {os.path.relpath(p, meshes): file_sha256(p) for p in clouds[c].used}
                                      for c in categories}
+        warns = [w for c in categories for w in clouds[c].warnings]
+        inputs["meshes"]["warnings"] = warns
+        if strict and warns:
+            raise BuildError(f"{warns[0]['path']}: {warns[0]['warning']} (--strict; {len(warns)} warning(s) in all)")
         if method != "import-spd" and not any(len(cc.used) for cc in clouds.values()):
             n_skip = sum(len(cc.skipped) for cc in clouds.values())
             first = next((s for cc in clouds.values() for s in cc.skipped), None)
@@ -246,12 +271,14 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                         "categories": cats, "losses": losses}, tmp)
         extra["final_loss"] = losses[-1] if losses else None
 
+    check_in_nocs(priors)
     check_distinct(priors)
     reports = {}
     for c in tqdm(list(priors), desc="consensus", disable=not progress, unit="category"):
         cc = clouds.get(c)
         info = {"method": method, "mug_frame": mug_frame if c == "mug" else None,
-                "instances_used": cc.used if cc else [], "instances_skipped": cc.skipped if cc else []}
+                "instances_used": cc.used if cc else [], "instances_skipped": cc.skipped if cc else [],
+                "instances_warnings": cc.warnings if cc else []}
         rep = write_category(out, c, priors[c], cc.points if cc else None, info, grid, recon, seed)
         reports[c] = rep
     missing = [c for c in categories if c not in priors]

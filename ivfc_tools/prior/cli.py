@@ -44,13 +44,20 @@ from ..extras import available, install_hint
                    "as SPD ships it (pair it with mug_meta-transformed poses). import-spd only.")
 @click.option("--category-map", type=click.Path(dir_okay=False, path_type=str), default=None,
               help="JSON {model name: category} for nocs-real models whose name does not start with a category.")
+@click.option("--dataset-root", type=click.Path(file_okay=False, exists=True, path_type=str), default=None,
+              help="NOCS dataset root: --layout nocs-real model categories from the class ids of its "
+                   "Real/{train,test}/scene_*/*_meta.txt (--category-map entries take precedence).")
 @click.option("--allow-topology", is_flag=True, default=False,
               help="Accept consensus meshes that miss their expected topology or the fidelity tolerance (a warning "
                    "instead of exit 1).")
+@click.option("--strict", is_flag=True, default=False,
+              help="Stop (exit 1) on an input model of implausible scale (far outside the NOCS cube) or orientation "
+                   "(symmetry axis not y) instead of a warning.")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
 @output_options
 def build_prior(meshes, layout, categories, method, spd_file, n_points, grid, recon, epochs, ae_lr,
-                ae_width, seed, mug_frame, category_map, allow_topology, out, quiet, as_json):
+                ae_width, seed, mug_frame, category_map, dataset_root, allow_topology, strict, out, quiet,
+                as_json):
     """Per-category shape priors and watertight consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
@@ -64,7 +71,8 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, grid, re
         manifest = build_priors(out, method=method, meshes=meshes, layout=layout, categories=categories,
                                 spd_file=spd_file, n_points=n_points, grid=grid, recon=recon,
                                 epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width,
-                                allow_topology=allow_topology, category_map=category_map,
+                                allow_topology=allow_topology, category_map=category_map, strict=strict,
+                                dataset_root=dataset_root,
                                 progress=progress_enabled(quiet))
         failure = None
     except PriorCheckError as e:
@@ -73,6 +81,8 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, grid, re
         raise click.ClickException(" ".join(str(e).split())) from None
     if not manifest["categories"]:
         raise click.ClickException(f"{meshes}: no category has a usable mesh")
+    for w in manifest["inputs"].get("meshes", {}).get("warnings", []):
+        click.echo(f"Warning: {w['path']}: {w['warning']} (--strict makes this an error)", err=True)
     note(check_table(manifest), quiet)
     for c, r in manifest["categories"].items():
         if r["failures"] and allow_topology:

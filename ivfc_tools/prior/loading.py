@@ -5,9 +5,10 @@ Layouts (``--layout``):
 * ``nocs-camera``  NOCS CAMERA ``<dir>[/obj_models]/train/<synset>/<id>/model.obj`` (z-flipped at load);
                    without a ``train`` folder ``<dir>/<synset>/<id>/model.obj``
 * ``nocs-real``    NOCS Real ``<dir>[/obj_models]/real_train/<name>.obj`` + ``<name>.txt`` extents; the category
-                   is the model name's leading letters when they name a category (NOCS's real model names:
-                   ``bottle3_scene5_norm``, ``mug2_scene3_norm``, ``can_arizona_tea_norm``), or
-                   ``--category-map``'s entry
+                   is ``--category-map``'s entry, else the class id the frames' ``_meta.txt`` give the model
+                   (``--dataset-root``, :func:`meta_category_map`), else the model name's leading letters when
+                   they name a category (NOCS's real model names: ``bottle3_scene5_norm``, ``mug2_scene3_norm``,
+                   ``can_arizona_tea_norm``)
 * ``flat``         ``<dir>/<category>/*.{obj,ply,off,stl,glb,gltf}`` (normalized at load)
 * ``auto``         the first of the above that finds any file
 """
@@ -21,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..conventions import CATEGORIES, CATEGORY_OF_SYNSET, SYNSETS
-from ..meshio import MeshError, load_nocs_mesh, nocs_points, sample_surface
+from ..conventions import CATEGORIES, CATEGORY_OF_ID, CATEGORY_OF_SYNSET, SYNSETS
+from ..meshio import MeshError, load_nocs_mesh, nocs_points, normalize_to_nocs, sample_surface
+from . import sanity
 
 LAYOUTS = ("auto", "shapenet", "nocs-camera", "nocs-real", "flat")
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
@@ -37,6 +39,7 @@ class CategoryClouds:
     dense: np.ndarray
     used: list = field(default_factory=list)  # paths (str)
     skipped: list = field(default_factory=list)  # {"path", "reason"}
+    warnings: list = field(default_factory=list)  # {"path", "warning"}: scale / orientation (:mod:`sanity`)
 
 
 def _root(base: Path, sub: str) -> Path:
@@ -61,6 +64,45 @@ def load_category_map(path) -> dict[str, str]:
     return data
 
 
+def meta_category_map(dataset_root) -> tuple[dict[str, str], list[dict], int]:
+    """Categories of REAL275 models from the class ids of the frames' ``_meta.txt`` lines ``inst_id cls_id
+    model_name`` under ``<dataset_root>/Real/{train,test}/scene_*/`` (NOCS class ids 1..6; class 0 lines are
+    background and ignored, as SPD's ``preprocess/pose_data.py`` ``process_data`` reads them).
+
+    Returns ({model name: category}, conflicts [{"model", "reason"}] for models given several class ids or an
+    unknown one (left out of the map), number of meta files read). ValueError naming the file when none is
+    found or a file is malformed."""
+    from ..datasets.io import DatasetError, read_meta
+    from ..datasets.layout import REAL275
+
+    files = sorted(f for split in REAL275.splits
+                   for f in REAL275.split_dir(dataset_root, split).glob(f"{REAL275.scene_glob}/*_meta.txt"))
+    if not files:
+        raise ValueError(f"{dataset_root}: --dataset-root has no Real/{{train,test}}/scene_*/*_meta.txt")
+    seen: dict[str, dict[int, str]] = {}
+    for f in files:
+        try:
+            lines = read_meta(f)
+        except DatasetError as e:
+            raise ValueError(str(e)) from None
+        for _, cls, name, _ in lines:
+            if cls == 0:
+                continue
+            seen.setdefault(name, {}).setdefault(cls, str(f))
+    out, conflicts = {}, []
+    for name in sorted(seen):
+        ids = seen[name]
+        if len(ids) > 1:
+            conflicts.append({"model": name, "reason": "the frames' _meta.txt give class ids " + ", ".join(
+                f"{c} ({ids[c]})" for c in sorted(ids))})
+        elif next(iter(ids)) not in CATEGORY_OF_ID:
+            c = next(iter(ids))
+            conflicts.append({"model": name, "reason": f"unknown class id {c} in {ids[c]}"})
+        else:
+            out[name] = CATEGORY_OF_ID[next(iter(ids))]
+    return out, conflicts, len(files)
+
+
 def real_model_category(name: str, category_map: dict | None = None) -> str | None:
     """Category of a NOCS real model named ``name`` (file stem): the map's entry, else the leading letters
     before any digits or "_" when they are a category name (``mug2_scene3_norm`` -> mug), else None."""
@@ -71,17 +113,20 @@ def real_model_category(name: str, category_map: dict | None = None) -> str | No
 
 
 def discover(meshes: Path, layout: str, categories=CATEGORIES, category_map: dict | None = None,
-             unassigned: list | None = None) -> tuple[str, dict[str, list[tuple[Path, str]]]]:
+             unassigned: list | None = None, unknown: dict | None = None
+             ) -> tuple[str, dict[str, list[tuple[Path, str]]]]:
     """Model files per category: (resolved layout, {category: [(path, meshio kind), ...]} sorted by path).
 
-    nocs-real models whose category is unknown are appended to ``unassigned`` as {"path", "reason"}."""
+    nocs-real models whose category is unknown are appended to ``unassigned`` as {"path", "reason"};
+    ``unknown`` {model name: reason} names models to leave unassigned unless ``category_map`` has them (the
+    conflicts of :func:`meta_category_map`)."""
     meshes = Path(meshes)
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}")
     if layout == "auto":
         for cand in LAYOUTS[1:]:
             skipped: list = []
-            found = discover(meshes, cand, categories, category_map, skipped)[1]
+            found = discover(meshes, cand, categories, category_map, skipped, unknown)[1]
             if any(found.values()):
                 if unassigned is not None:
                     unassigned.extend(skipped)
@@ -98,6 +143,10 @@ def discover(meshes: Path, layout: str, categories=CATEGORIES, category_map: dic
     elif layout == "nocs-real":
         root = _root(meshes, "real_train")
         for p in sorted(root.glob("*.obj")):
+            if unknown and p.stem in unknown and p.stem not in (category_map or {}):
+                if unassigned is not None:
+                    unassigned.append({"path": str(p), "reason": unknown[p.stem]})
+                continue
             cat = real_model_category(p.stem, category_map)
             if cat in out:
                 out[cat].append((p, "real"))
@@ -125,18 +174,28 @@ def _mesh_rng(seed: int, path: Path, root: Path) -> np.random.Generator:
 
 def load_category(category: str, entries, root: Path, seed: int = 0, n_points: int = 1024,
                   n_dense: int = 4096) -> CategoryClouds:
-    """Load, NOCS-normalize and sample each (path, kind); unusable files go to ``skipped`` with the reason."""
-    pts, dense, used, skipped = [], [], [], []
+    """Load, NOCS-normalize and sample each (path, kind); unusable files go to ``skipped`` with the reason,
+    implausible scale or orientation (:mod:`sanity`) to ``warnings``."""
+    pts, dense, used, skipped, warns = [], [], [], [], []
     for path, kind in entries:
         try:
-            mesh = load_nocs_mesh(path, kind)
+            if kind in ("flat", "shapenet"):  # the file's own coordinates for the scale check, then normalized
+                raw = load_nocs_mesh(path, "nocs")
+                mesh = normalize_to_nocs(raw)[0]
+            else:
+                raw = mesh = load_nocs_mesh(path, kind)
             rng = _mesh_rng(seed, Path(path), Path(root))
-            dense.append(sample_surface(mesh, n_dense, rng))
-            pts.append(nocs_points(mesh, rng, n_dense=n_dense, n_mid=max(n_points, n_dense // 2), n_out=n_points))
-            used.append(str(path))
+            d = sample_surface(mesh, n_dense, rng)
+            p = nocs_points(mesh, rng, n_dense=n_dense, n_mid=max(n_points, n_dense // 2), n_out=n_points)
+            w = [sanity.scale_warning(raw.vertices, kind), sanity.orientation_warning(d, category)]
         except (MeshError, ValueError) as e:
             reason = e.reason if isinstance(e, MeshError) else str(e)
             skipped.append({"path": str(path), "reason": reason})
+            continue
+        dense.append(d)
+        pts.append(p)
+        used.append(str(path))
+        warns.extend({"path": str(path), "warning": x} for x in w if x)
     shape = (0, n_points, 3)
     return CategoryClouds(category, np.array(pts) if pts else np.zeros(shape),
-                          np.array(dense) if dense else np.zeros((0, n_dense, 3)), used, skipped)
+                          np.array(dense) if dense else np.zeros((0, n_dense, 3)), used, skipped, warns)
