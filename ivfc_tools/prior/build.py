@@ -170,7 +170,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
                  ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
                  ae_width: float = 1.0, allow_topology: bool = False, category_map=None,
-                 strict: bool = False, dataset_root=None) -> dict:
+                 strict: bool = False, dataset_root=None, cache_dir=None) -> dict:
     """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written).
 
     Input models of implausible scale or orientation (:mod:`ivfc_tools.prior.sanity`) are listed in the
@@ -206,6 +206,8 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
         meshes = Path(meshes)
         if not meshes.is_dir():
             raise BuildError(f"{meshes}: --meshes is not a directory")
+        if cache_dir is not None and Path(cache_dir).resolve().is_relative_to(meshes.resolve()):
+            raise BuildError(f"{cache_dir}: --cache-dir must not be inside --meshes (nothing is written there)")
         if dataset_root is not None and layout not in ("nocs-real", "auto"):
             raise BuildError(f"--dataset-root applies to --layout nocs-real (not {layout})")
         try:
@@ -223,7 +225,7 @@ def build_priors(out, method: str = "spd-ae", meshes=None, layout: str = "auto",
                                                  "models": len(meta), "conflicts": conflicts}}
                                if dataset_root else {})}
         for c in tqdm(categories, desc="load meshes", disable=not progress, unit="category"):
-            clouds[c] = loading.load_category(c, found[c], meshes, seed=seed, n_points=n_points)
+            clouds[c] = loading.load_category(c, found[c], meshes, seed=seed, n_points=n_points, cache_dir=cache_dir)
         inputs["meshes"]["files"] = {c: {os.path.relpath(p, meshes): file_sha256(p) for p in clouds[c].used}
                                      for c in categories}
         warns = [w for c in categories for w in clouds[c].warnings]

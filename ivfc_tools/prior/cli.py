@@ -47,6 +47,9 @@ from ..extras import available, install_hint
 @click.option("--dataset-root", type=click.Path(file_okay=False, exists=True, path_type=str), default=None,
               help="NOCS dataset root: --layout nocs-real model categories from the class ids of its "
                    "Real/{train,test}/scene_*/*_meta.txt (--category-map entries take precedence).")
+@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=str), default=None,
+              help="Keep each model's samples here (keyed by file content and sampling parameters) and reuse them "
+                   "on the next run; not inside --meshes.")
 @click.option("--allow-topology", is_flag=True, default=False,
               help="Accept consensus meshes that miss their expected topology or the fidelity tolerance (a warning "
                    "instead of exit 1).")
@@ -56,8 +59,8 @@ from ..extras import available, install_hint
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=str), help="Output PRIORS folder.")
 @output_options
 def build_prior(meshes, layout, categories, method, spd_file, n_points, grid, recon, epochs, ae_lr,
-                ae_width, seed, mug_frame, category_map, dataset_root, allow_topology, strict, out, quiet,
-                as_json):
+                ae_width, seed, mug_frame, category_map, dataset_root, cache_dir, allow_topology, strict,
+                out, quiet, as_json):
     """Per-category shape priors and watertight consensus meshes (NOCS frame) under OUT.
 
     Writes OUT/<category>/{prior_points.npy, consensus.ply, consensus.obj, report.json, preview.png} and
@@ -72,7 +75,7 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, grid, re
                                 spd_file=spd_file, n_points=n_points, grid=grid, recon=recon,
                                 epochs=epochs, seed=seed, mug_frame=mug_frame, ae_lr=ae_lr, ae_width=ae_width,
                                 allow_topology=allow_topology, category_map=category_map, strict=strict,
-                                dataset_root=dataset_root,
+                                dataset_root=dataset_root, cache_dir=cache_dir,
                                 progress=progress_enabled(quiet))
         failure = None
     except PriorCheckError as e:

@@ -14,6 +14,7 @@ Layouts (``--layout``):
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import zlib
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import CATEGORIES, CATEGORY_OF_ID, CATEGORY_OF_SYNSET, SYNSETS
+from ..fsutil import atomic_path, file_sha256
 from ..meshio import MeshError, load_nocs_mesh, nocs_points, normalize_to_nocs, sample_surface
 from . import sanity
 
@@ -163,39 +165,76 @@ def discover(meshes: Path, layout: str, categories=CATEGORIES, category_map: dic
     return layout, out
 
 
-def _mesh_rng(seed: int, path: Path, root: Path) -> np.random.Generator:
+def _mesh_rng(seed: int, rel: str) -> np.random.Generator:
     """Per-mesh generator keyed by its path relative to the input folder (stable when others are added)."""
-    try:
-        rel = path.relative_to(root).as_posix()
-    except ValueError:
-        rel = path.as_posix()
     return np.random.default_rng([seed, zlib.crc32(rel.encode())])
 
 
+CACHE_VERSION = 1
+"""Bumped whenever the loading or sampling changes, so older cache entries are not reused."""
+
+
+def _cache_file(cache_dir: Path, path: Path, kind: str, rel: str, category: str, seed: int, n_points: int,
+                n_dense: int) -> Path:
+    """Cache entry of one model's samples: named by the hash of its content and every sampling parameter."""
+    key = json.dumps([CACHE_VERSION, file_sha256(path), kind, rel, category, seed, n_points, n_dense])
+    return Path(cache_dir) / f"{hashlib.sha256(key.encode()).hexdigest()}.npz"
+
+
+def _sample_one(path: Path, kind: str, category: str, rng, n_points: int, n_dense: int):
+    """(dense (n_dense, 3), points (n_points, 3), warnings [str]) of one model file."""
+    if kind in ("flat", "shapenet"):  # the file's own coordinates for the scale check, then normalized
+        raw = load_nocs_mesh(path, "nocs")
+        mesh = normalize_to_nocs(raw)[0]
+    else:
+        raw = mesh = load_nocs_mesh(path, kind)
+    d = sample_surface(mesh, n_dense, rng)
+    p = nocs_points(mesh, rng, n_dense=n_dense, n_mid=max(n_points, n_dense // 2), n_out=n_points)
+    w = [sanity.scale_warning(raw.vertices, kind), sanity.orientation_warning(d, category)]
+    return d, p, [x for x in w if x]
+
+
 def load_category(category: str, entries, root: Path, seed: int = 0, n_points: int = 1024,
-                  n_dense: int = 4096) -> CategoryClouds:
+                  n_dense: int = 4096, cache_dir=None) -> CategoryClouds:
     """Load, NOCS-normalize and sample each (path, kind); unusable files go to ``skipped`` with the reason,
-    implausible scale or orientation (:mod:`sanity`) to ``warnings``."""
+    implausible scale or orientation (:mod:`sanity`) to ``warnings``.
+
+    ``cache_dir``: each model's samples and warnings are kept there (``<sha256>.npz``, keyed by the file's
+    content and the sampling parameters) and reused on the next run; an unreadable entry is recomputed."""
     pts, dense, used, skipped, warns = [], [], [], [], []
     for path, kind in entries:
+        path = Path(path)
         try:
-            if kind in ("flat", "shapenet"):  # the file's own coordinates for the scale check, then normalized
-                raw = load_nocs_mesh(path, "nocs")
-                mesh = normalize_to_nocs(raw)[0]
-            else:
-                raw = mesh = load_nocs_mesh(path, kind)
-            rng = _mesh_rng(seed, Path(path), Path(root))
-            d = sample_surface(mesh, n_dense, rng)
-            p = nocs_points(mesh, rng, n_dense=n_dense, n_mid=max(n_points, n_dense // 2), n_out=n_points)
-            w = [sanity.scale_warning(raw.vertices, kind), sanity.orientation_warning(d, category)]
+            rel = path.relative_to(root).as_posix()
+        except ValueError:
+            rel = path.as_posix()
+        try:
+            cached = None
+            if cache_dir is not None:
+                cf = _cache_file(cache_dir, path, kind, rel, category, seed, n_points, n_dense)
+                try:
+                    with np.load(cf, allow_pickle=False) as z:
+                        cached = z["dense"], z["points"], [str(x) for x in z["warnings"]]
+                    if cached[0].shape != (n_dense, 3) or cached[1].shape != (n_points, 3):
+                        cached = None
+                except (OSError, ValueError, KeyError):
+                    cached = None
+            if cached is None:
+                cached = _sample_one(path, kind, category, _mesh_rng(seed, rel), n_points, n_dense)
+                if cache_dir is not None:
+                    Path(cache_dir).mkdir(parents=True, exist_ok=True)
+                    with atomic_path(cf) as tmp:
+                        with open(tmp, "wb") as f:
+                            np.savez(f, dense=cached[0], points=cached[1], warnings=np.array(cached[2], dtype=str))
         except (MeshError, ValueError) as e:
             reason = e.reason if isinstance(e, MeshError) else str(e)
             skipped.append({"path": str(path), "reason": reason})
             continue
+        d, p, w = cached
         dense.append(d)
         pts.append(p)
         used.append(str(path))
-        warns.extend({"path": str(path), "warning": x} for x in w if x)
+        warns.extend({"path": str(path), "warning": x} for x in w)
     shape = (0, n_points, 3)
     return CategoryClouds(category, np.array(pts) if pts else np.zeros(shape),
                           np.array(dense) if dense else np.zeros((0, n_dense, 3)), used, skipped, warns)
