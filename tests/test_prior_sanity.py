@@ -36,7 +36,7 @@ def test_orientation_warning_finds_the_symmetry_axis():
     w = sanity.orientation_warning(_samples(side), "mug")
     assert w is not None and w.startswith("axis of symmetry along z") and "along y (up)" in w
     r = [sanity.roundness(_samples(side), a) for a in range(3)]
-    assert r[2] < 0.05 < 0.2 < r[1]  # circular about z, far from it about y
+    assert r[2] < 0.05 and r[1] > 0.2  # circular about z, far from it about y
     can = trimesh.creation.cylinder(radius=0.35, height=0.8, sections=64)  # axis z
     assert "along z" in sanity.orientation_warning(_samples(normalize_to_nocs(can)[0]), "can")
     assert sanity.orientation_warning(_samples(side), "camera") is None  # not a body of revolution

@@ -83,7 +83,8 @@ def is_manifold(mesh: trimesh.Trimesh) -> bool:
 
 def _finish(mesh: trimesh.Trimesh, pts: np.ndarray, category, info: dict, max_faces: int, recon: str, taubin: int,
             max_dist: float):
-    """Decimate, smooth and orient one candidate mesh and check it: (mesh, info, ranking key, failures)."""
+    """Decimate, smooth and orient one candidate mesh and check it: (mesh, info, ranking key, the attempt's
+    summary for ``attempts``)."""
     from . import topology
 
     mesh = decimate(mesh, max_faces, recon)
@@ -124,7 +125,7 @@ def thinned_solid(pts: np.ndarray, r_outer: float, r_inner: float, delta: float,
     fi = np.pad(inner.f, 1, mode="edge")
     th, removed = thinning.thin(w, fi < 0, priority=fi)
     mesh = surface.voxel_surface(inner, th)
-    info.update(voxel_faces=int(len(mesh.faces)), thinned_to=r_inner, voxels_thinned=int(removed))
+    info.update(voxel_faces=len(mesh.faces), thinned_to=r_inner, voxels_thinned=int(removed))
     return mesh, info
 
 
@@ -150,7 +151,7 @@ def build_consensus(points: np.ndarray, recon: str = "open3d", category: str | N
     pts = np.asarray(points, dtype=np.float64)
     best = None
     attempts = []
-    params = dict(max_faces=max_faces, recon=recon, skin=delta, grid=grid, taubin_iterations=taubin)
+    params = {"max_faces": max_faces, "recon": recon, "skin": delta, "grid": grid, "taubin_iterations": taubin}
     for attempt, r in enumerate(radii):
         field = solid.closing_field(pts, r=r, delta=delta, h=grid)
         mesh, info = surface.extract(field, pts)

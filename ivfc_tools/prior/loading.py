@@ -223,9 +223,8 @@ def load_category(category: str, entries, root: Path, seed: int = 0, n_points: i
                 cached = _sample_one(path, kind, category, _mesh_rng(seed, rel), n_points, n_dense)
                 if cache_dir is not None:
                     Path(cache_dir).mkdir(parents=True, exist_ok=True)
-                    with atomic_path(cf) as tmp:
-                        with open(tmp, "wb") as f:
-                            np.savez(f, dense=cached[0], points=cached[1], warnings=np.array(cached[2], dtype=str))
+                    with atomic_path(cf) as tmp, open(tmp, "wb") as f:
+                        np.savez(f, dense=cached[0], points=cached[1], warnings=np.array(cached[2], dtype=str))
         except (MeshError, ValueError) as e:
             reason = e.reason if isinstance(e, MeshError) else str(e)
             skipped.append({"path": str(path), "reason": reason})

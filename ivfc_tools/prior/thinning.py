@@ -22,16 +22,18 @@ _OFFS = np.stack(np.meshgrid((-1, 0, 1), (-1, 0, 1), (-1, 0, 1), indexing="ij"),
 
 
 def _pos(d) -> int:
+    """Neighbourhood position of offset d (3,) in {-1, 0, 1}."""
     return int((d[0] + 1) * 9 + (d[1] + 1) * 3 + (d[2] + 1))
 
 
 def _cells():
-    """Neighbourhood positions touching each vertex (8), edge (12) and face (6) of the centre cube, the
-    vertex pairs of the edges, and the critical-configuration blocks containing the centre."""
+    """Neighbourhood positions touching each vertex (8), edge (12: the voxels (du, dv, du + dv) around it,
+    also its critical 2x2 configuration) and face (6) of the centre cube, the vertex pairs of the edges, and
+    the 2x2x2 blocks containing the centre with their opposite corner pairs."""
     signs = [(sx, sy, sz) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
     vert = [[_pos((dx, dy, dz)) for dx in (0, s[0]) for dy in (0, s[1]) for dz in (0, s[2])
              if (dx, dy, dz) != (0, 0, 0)] for s in signs]
-    edges, edge_verts, edge_crit = [], [], []
+    edges, edge_verts = [], []
     for a in range(3):
         u, v = [x for x in range(3) if x != a]
         for su in (-1, 1):
@@ -42,19 +44,19 @@ def _cells():
                 edges.append([_pos(du), _pos(dv), _pos(du + dv)])
                 ends = [s for s in signs if s[u] == su and s[v] == sv]
                 edge_verts.append([signs.index(e) for e in ends])
-                edge_crit.append((_pos(du), _pos(dv), _pos(du + dv)))
     faces = [_pos(d) for d in _OFFS if np.abs(d).sum() == 1]
     # 2x2x2 blocks at each vertex of the centre: the 8 voxels {0, s}^3 and the opposite corner pairs
     blocks = []
     for s in signs:
         cube = [(dx, dy, dz) for dx in (0, s[0]) for dy in (0, s[1]) for dz in (0, s[2])]
         pos = [_pos(c) for c in cube]
-        opp = {tuple(sorted((pos[i], pos[cube.index(tuple(s[k] - cube[i][k] for k in range(3)))]))) for i in range(8)}
+        far = [cube.index(tuple(s[k] - c[k] for k in range(3))) for c in cube]  # the opposite corner
+        opp = {tuple(sorted((pos[i], pos[far[i]]))) for i in range(8)}
         blocks.append((pos, sorted(opp)))
-    return vert, edges, np.array(edge_verts), edge_crit, faces, blocks
+    return vert, edges, np.array(edge_verts), faces, blocks
 
 
-_VERT, _EDGE, _EDGE_VERTS, _EDGE_CRIT, _FACE, _BLOCKS = _cells()
+_VERT, _EDGE, _EDGE_VERTS, _FACE, _BLOCKS = _cells()
 
 
 def removable(nb: np.ndarray) -> np.ndarray:
@@ -77,7 +79,7 @@ def removable(nb: np.ndarray) -> np.ndarray:
     connected = np.all((lab == lmin) | ~vin, axis=1)
     ok = (chi == 1) & connected
     # well-composed after removal: around each edge of x, x and the diagonal voxel empty with both sides solid
-    for pu, pv, pd in _EDGE_CRIT:
+    for pu, pv, pd in _EDGE:
         ok &= ~(nb[:, pu] & nb[:, pv] & ~nb[:, pd])
     after = nb.copy()
     after[:, 13] = False
@@ -92,8 +94,9 @@ def removable(nb: np.ndarray) -> np.ndarray:
 def thin(solid: np.ndarray, keep: np.ndarray, priority: np.ndarray | None = None, max_rounds: int = 200):
     """Remove simple voxels of ``solid`` (nx, ny, nz) bool, well-composed with an empty border, that are not
     in ``keep`` (same shape), until none is left; the result contains ``solid & keep`` and has ``solid``'s
-    topology. ``priority`` (same shape, float): within a round, only boundary voxels with priority at least
-    the round's threshold go first (outermost first), so the solid shrinks evenly toward ``keep``.
+    topology. ``priority`` (same shape, float, larger = farther outside ``keep``): each round tries only the
+    boundary voxels with at least the median priority, so the solid shrinks evenly toward ``keep``; once none
+    of those is removable, every boundary voxel.
 
     Returns (thinned solid, voxels removed)."""
     s = np.asarray(solid, dtype=bool).copy()
