@@ -225,8 +225,8 @@ def load_category(category: str, entries, root: Path, seed: int = 0, n_points: i
                     Path(cache_dir).mkdir(parents=True, exist_ok=True)
                     with atomic_path(cf) as tmp, open(tmp, "wb") as f:
                         np.savez(f, dense=cached[0], points=cached[1], warnings=np.array(cached[2], dtype=str))
-        except (MeshError, ValueError) as e:
-            reason = e.reason if isinstance(e, MeshError) else str(e)
+        except (MeshError, ValueError, OSError) as e:  # OSError: an unreadable file while hashing it for the cache
+            reason = e.reason if isinstance(e, MeshError) else " ".join(str(e).split())
             skipped.append({"path": str(path), "reason": reason})
             continue
         d, p, w = cached
