@@ -107,8 +107,6 @@ def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
     assert rep["topology"]["genus"] == man["categories"]["can"]["genus"] and rep["topology"]["components"] >= 1
 
 
-@pytest.mark.xfail(strict=True, reason="camera: genus 0 only at closing radii >= 0.04 whose mesh is 0.015 from the "
-                   "points; radii <= 0.025 follow the points (mean 0.007) with genus 15")
 def test_import_spd_all_six_pass_the_check(spd_priors):
     man = store.load_manifest(spd_priors)
     assert {c: man["categories"][c]["failures"] for c in ALL} == {c: [] for c in ALL}

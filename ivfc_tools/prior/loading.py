@@ -5,14 +5,16 @@ Layouts (``--layout``):
 * ``nocs-camera``  NOCS CAMERA ``<dir>[/obj_models]/train/<synset>/<id>/model.obj`` (z-flipped at load);
                    without a ``train`` folder ``<dir>/<synset>/<id>/model.obj``
 * ``nocs-real``    NOCS Real ``<dir>[/obj_models]/real_train/<name>.obj`` + ``<name>.txt`` extents; the category
-                   is the model name's leading letters when they name a category (NOCS's real model names:
-                   ``bottle3_scene5_norm``, ``mug2_scene3_norm``, ``can_arizona_tea_norm``), or
-                   ``--category-map``'s entry
+                   is ``--category-map``'s entry, else the class id the frames' ``_meta.txt`` give the model
+                   (``--dataset-root``, :func:`meta_category_map`), else the model name's leading letters when
+                   they name a category (NOCS's real model names: ``bottle3_scene5_norm``, ``mug2_scene3_norm``,
+                   ``can_arizona_tea_norm``)
 * ``flat``         ``<dir>/<category>/*.{obj,ply,off,stl,glb,gltf}`` (normalized at load)
 * ``auto``         the first of the above that finds any file
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import zlib
@@ -21,8 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..conventions import CATEGORIES, CATEGORY_OF_SYNSET, SYNSETS
-from ..meshio import MeshError, load_nocs_mesh, nocs_points, sample_surface
+from ..conventions import CATEGORIES, CATEGORY_OF_ID, CATEGORY_OF_SYNSET, SYNSETS
+from ..fsutil import atomic_path, file_sha256
+from ..meshio import MeshError, load_nocs_mesh, nocs_points, normalize_to_nocs, sample_surface
+from . import sanity
 
 LAYOUTS = ("auto", "shapenet", "nocs-camera", "nocs-real", "flat")
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
@@ -37,6 +41,7 @@ class CategoryClouds:
     dense: np.ndarray
     used: list = field(default_factory=list)  # paths (str)
     skipped: list = field(default_factory=list)  # {"path", "reason"}
+    warnings: list = field(default_factory=list)  # {"path", "warning"}: scale / orientation (:mod:`sanity`)
 
 
 def _root(base: Path, sub: str) -> Path:
@@ -61,6 +66,45 @@ def load_category_map(path) -> dict[str, str]:
     return data
 
 
+def meta_category_map(dataset_root) -> tuple[dict[str, str], list[dict], int]:
+    """Categories of REAL275 models from the class ids of the frames' ``_meta.txt`` lines ``inst_id cls_id
+    model_name`` under ``<dataset_root>/Real/{train,test}/scene_*/`` (NOCS class ids 1..6; class 0 lines are
+    background and ignored, as SPD's ``preprocess/pose_data.py`` ``process_data`` reads them).
+
+    Returns ({model name: category}, conflicts [{"model", "reason"}] for models given several class ids or an
+    unknown one (left out of the map), number of meta files read). ValueError naming the file when none is
+    found or a file is malformed."""
+    from ..datasets.io import DatasetError, read_meta
+    from ..datasets.layout import REAL275
+
+    files = sorted(f for split in REAL275.splits
+                   for f in REAL275.split_dir(dataset_root, split).glob(f"{REAL275.scene_glob}/*_meta.txt"))
+    if not files:
+        raise ValueError(f"{dataset_root}: --dataset-root has no Real/{{train,test}}/scene_*/*_meta.txt")
+    seen: dict[str, dict[int, str]] = {}
+    for f in files:
+        try:
+            lines = read_meta(f)
+        except DatasetError as e:
+            raise ValueError(str(e)) from None
+        for _, cls, name, _ in lines:
+            if cls == 0:
+                continue
+            seen.setdefault(name, {}).setdefault(cls, str(f))
+    out, conflicts = {}, []
+    for name in sorted(seen):
+        ids = seen[name]
+        if len(ids) > 1:
+            conflicts.append({"model": name, "reason": "the frames' _meta.txt give class ids " + ", ".join(
+                f"{c} ({ids[c]})" for c in sorted(ids))})
+        elif next(iter(ids)) not in CATEGORY_OF_ID:
+            c = next(iter(ids))
+            conflicts.append({"model": name, "reason": f"unknown class id {c} in {ids[c]}"})
+        else:
+            out[name] = CATEGORY_OF_ID[next(iter(ids))]
+    return out, conflicts, len(files)
+
+
 def real_model_category(name: str, category_map: dict | None = None) -> str | None:
     """Category of a NOCS real model named ``name`` (file stem): the map's entry, else the leading letters
     before any digits or "_" when they are a category name (``mug2_scene3_norm`` -> mug), else None."""
@@ -71,17 +115,20 @@ def real_model_category(name: str, category_map: dict | None = None) -> str | No
 
 
 def discover(meshes: Path, layout: str, categories=CATEGORIES, category_map: dict | None = None,
-             unassigned: list | None = None) -> tuple[str, dict[str, list[tuple[Path, str]]]]:
+             unassigned: list | None = None, unknown: dict | None = None
+             ) -> tuple[str, dict[str, list[tuple[Path, str]]]]:
     """Model files per category: (resolved layout, {category: [(path, meshio kind), ...]} sorted by path).
 
-    nocs-real models whose category is unknown are appended to ``unassigned`` as {"path", "reason"}."""
+    nocs-real models whose category is unknown are appended to ``unassigned`` as {"path", "reason"};
+    ``unknown`` {model name: reason} names models to leave unassigned unless ``category_map`` has them (the
+    conflicts of :func:`meta_category_map`)."""
     meshes = Path(meshes)
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}")
     if layout == "auto":
         for cand in LAYOUTS[1:]:
             skipped: list = []
-            found = discover(meshes, cand, categories, category_map, skipped)[1]
+            found = discover(meshes, cand, categories, category_map, skipped, unknown)[1]
             if any(found.values()):
                 if unassigned is not None:
                     unassigned.extend(skipped)
@@ -98,6 +145,10 @@ def discover(meshes: Path, layout: str, categories=CATEGORIES, category_map: dic
     elif layout == "nocs-real":
         root = _root(meshes, "real_train")
         for p in sorted(root.glob("*.obj")):
+            if unknown and p.stem in unknown and p.stem not in (category_map or {}):
+                if unassigned is not None:
+                    unassigned.append({"path": str(p), "reason": unknown[p.stem]})
+                continue
             cat = real_model_category(p.stem, category_map)
             if cat in out:
                 out[cat].append((p, "real"))
@@ -114,29 +165,75 @@ def discover(meshes: Path, layout: str, categories=CATEGORIES, category_map: dic
     return layout, out
 
 
-def _mesh_rng(seed: int, path: Path, root: Path) -> np.random.Generator:
+def _mesh_rng(seed: int, rel: str) -> np.random.Generator:
     """Per-mesh generator keyed by its path relative to the input folder (stable when others are added)."""
-    try:
-        rel = path.relative_to(root).as_posix()
-    except ValueError:
-        rel = path.as_posix()
     return np.random.default_rng([seed, zlib.crc32(rel.encode())])
 
 
+CACHE_VERSION = 1
+"""Bumped whenever the loading or sampling changes, so older cache entries are not reused."""
+
+
+def _cache_file(cache_dir: Path, path: Path, kind: str, rel: str, category: str, seed: int, n_points: int,
+                n_dense: int) -> Path:
+    """Cache entry of one model's samples: named by the hash of its content and every sampling parameter."""
+    key = json.dumps([CACHE_VERSION, file_sha256(path), kind, rel, category, seed, n_points, n_dense])
+    return Path(cache_dir) / f"{hashlib.sha256(key.encode()).hexdigest()}.npz"
+
+
+def _sample_one(path: Path, kind: str, category: str, rng, n_points: int, n_dense: int):
+    """(dense (n_dense, 3), points (n_points, 3), warnings [str]) of one model file."""
+    if kind in ("flat", "shapenet"):  # the file's own coordinates for the scale check, then normalized
+        raw = load_nocs_mesh(path, "nocs")
+        mesh = normalize_to_nocs(raw)[0]
+    else:
+        raw = mesh = load_nocs_mesh(path, kind)
+    d = sample_surface(mesh, n_dense, rng)
+    p = nocs_points(mesh, rng, n_dense=n_dense, n_mid=max(n_points, n_dense // 2), n_out=n_points)
+    w = [sanity.scale_warning(raw.vertices, kind), sanity.orientation_warning(d, category)]
+    return d, p, [x for x in w if x]
+
+
 def load_category(category: str, entries, root: Path, seed: int = 0, n_points: int = 1024,
-                  n_dense: int = 4096) -> CategoryClouds:
-    """Load, NOCS-normalize and sample each (path, kind); unusable files go to ``skipped`` with the reason."""
-    pts, dense, used, skipped = [], [], [], []
+                  n_dense: int = 4096, cache_dir=None) -> CategoryClouds:
+    """Load, NOCS-normalize and sample each (path, kind); unusable files go to ``skipped`` with the reason,
+    implausible scale or orientation (:mod:`sanity`) to ``warnings``.
+
+    ``cache_dir``: each model's samples and warnings are kept there (``<sha256>.npz``, keyed by the file's
+    content and the sampling parameters) and reused on the next run; an unreadable entry is recomputed."""
+    pts, dense, used, skipped, warns = [], [], [], [], []
     for path, kind in entries:
+        path = Path(path)
         try:
-            mesh = load_nocs_mesh(path, kind)
-            rng = _mesh_rng(seed, Path(path), Path(root))
-            dense.append(sample_surface(mesh, n_dense, rng))
-            pts.append(nocs_points(mesh, rng, n_dense=n_dense, n_mid=max(n_points, n_dense // 2), n_out=n_points))
-            used.append(str(path))
-        except (MeshError, ValueError) as e:
-            reason = e.reason if isinstance(e, MeshError) else str(e)
+            rel = path.relative_to(root).as_posix()
+        except ValueError:
+            rel = path.as_posix()
+        try:
+            cached = None
+            if cache_dir is not None:
+                cf = _cache_file(cache_dir, path, kind, rel, category, seed, n_points, n_dense)
+                try:
+                    with np.load(cf, allow_pickle=False) as z:
+                        cached = z["dense"], z["points"], [str(x) for x in z["warnings"]]
+                    if cached[0].shape != (n_dense, 3) or cached[1].shape != (n_points, 3):
+                        cached = None
+                except (OSError, ValueError, KeyError):
+                    cached = None
+            if cached is None:
+                cached = _sample_one(path, kind, category, _mesh_rng(seed, rel), n_points, n_dense)
+                if cache_dir is not None:
+                    Path(cache_dir).mkdir(parents=True, exist_ok=True)
+                    with atomic_path(cf) as tmp, open(tmp, "wb") as f:
+                        np.savez(f, dense=cached[0], points=cached[1], warnings=np.array(cached[2], dtype=str))
+        except (MeshError, ValueError, OSError) as e:  # OSError: an unreadable file while hashing it for the cache
+            reason = e.reason if isinstance(e, MeshError) else " ".join(str(e).split())
             skipped.append({"path": str(path), "reason": reason})
+            continue
+        d, p, w = cached
+        dense.append(d)
+        pts.append(p)
+        used.append(str(path))
+        warns.extend({"path": str(path), "warning": x} for x in w)
     shape = (0, n_points, 3)
     return CategoryClouds(category, np.array(pts) if pts else np.zeros(shape),
-                          np.array(dense) if dense else np.zeros((0, n_dense, 3)), used, skipped)
+                          np.array(dense) if dense else np.zeros((0, n_dense, 3)), used, skipped, warns)
