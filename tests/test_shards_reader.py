@@ -1,8 +1,6 @@
 """Shard writer -> reader round trip, sample selection, validation errors, and the sample JSON bytes."""
 import dataclasses
-import io
 import json
-import tarfile
 
 import numpy as np
 import pytest
@@ -14,6 +12,8 @@ from ivfc_tools.shards import ShardError
 from ivfc_tools.shards.reader import count_samples, decode_members, iter_shard, split_name
 from ivfc_tools.shards.sample import SampleMeta
 from ivfc_tools.shards.writer import ShardWriter, encode_sample
+
+from helpers.hostile import write_tar
 
 
 @pytest.fixture(scope="module")
@@ -37,13 +37,6 @@ def shard(samples, tmp_path_factory):
     return path
 
 
-def _tar(path, members):
-    with tarfile.open(path, "w") as tf:
-        for name, data in members:
-            ti = tarfile.TarInfo(name)
-            ti.size = len(data)
-            tf.addfile(ti, io.BytesIO(data))
-    return path
 
 
 def test_round_trip_is_exact(samples, shard):
@@ -110,13 +103,13 @@ def test_bad_shards_are_one_line_errors(samples, shard, tmp_path):
     cut.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
     with pytest.raises(ShardError, match=r"cut\.tar: truncated or corrupt tar shard"):
         list(iter_shard(cut))
-    split = _tar(tmp_path / "split.tar", [("a.json", b"{}"), ("b.json", b"{}"), ("a.rgb.png", b"")])
+    split = write_tar(tmp_path / "split.tar", [("a.json", b"{}"), ("b.json", b"{}"), ("a.rgb.png", b"")])
     with pytest.raises(ShardError, match=r"split\.tar: members of sample a are not consecutive"):
         list(iter_shard(split))
-    twice = _tar(tmp_path / "twice.tar", [("a.json", b"{}"), ("a.json", b"{}")])
+    twice = write_tar(tmp_path / "twice.tar", [("a.json", b"{}"), ("a.json", b"{}")])
     with pytest.raises(ShardError, match="sample a has two json members"):
         list(iter_shard(twice))
-    nosuf = _tar(tmp_path / "nosuf.tar", [("README", b"x")])
+    nosuf = write_tar(tmp_path / "nosuf.tar", [("README", b"x")])
     with pytest.raises(ShardError, match="'README' is not named <key>.<suffix>"):
         list(iter_shard(nosuf))
     members = encode_sample(samples[0], half=False)
