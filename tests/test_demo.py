@@ -57,7 +57,7 @@ def test_demo_tiny_runs_every_stage_and_resumes(tmp_path, spd_priors):
 
     # 20 iterations beat the same network at initialization, over every test instance (no IoU matching: the
     # robust measures at this scale): median rotation error and median t/s error
-    inst = json.loads((out / "eval" / "instances.json").read_text())
+    inst = json.loads((out / "eval-gt-boxes" / "instances.json").read_text())
     assert inst["trained"]["n"] == inst["untrained"]["n"] == n_inst
     assert inst["trained"]["median_deg"] < inst["untrained"]["median_deg"]
     assert inst["trained"]["median_shift_d"] < inst["untrained"]["median_shift_d"]
