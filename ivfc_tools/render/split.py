@@ -7,6 +7,7 @@ Like ``multiprocessing``, a script calling it with ``workers`` > 1 needs the ``i
 """
 from __future__ import annotations
 
+from dataclasses import asdict, fields
 from pathlib import Path
 
 from .config import RenderConfig
@@ -14,7 +15,6 @@ from .maps import MapParams
 from .planfile import frames_of, read_plan
 from .preflight import check_priors_dir, require_instances
 from .run import RenderResult, run_render, write_render_plan
-from .skips import DEFAULT_MAX_SKIP_FRACTION
 from .worker import prestart
 
 
@@ -63,10 +63,12 @@ def _prepare(dataset, root, split, priors, out, plan, *, cache_dir, derive, mug_
     return frames, cfg
 
 
-_DEFAULTS = dict(cache_dir=None, derive=False, mug_meta=None, labels_in_mug_frame=False, backend="raycast",
-                 workers=1, map_size=128, rgb_size=576, pad=2.5, ball_radius=0.5, half=False, shard_size=1000,
-                 num_shards=1, shard_index=0, resume=False, verify=False, executor="local",
-                 max_skip_fraction=DEFAULT_MAX_SKIP_FRACTION, progress=False)
+_RUN_DEFAULTS = {f.name: f.default for f in fields(RenderConfig)
+                 if f.name in ("backend", "workers", "shard_size", "num_shards", "shard_index", "resume",
+                               "max_skip_fraction")}
+_DEFAULTS = dict(cache_dir=None, derive=False, mug_meta=None, labels_in_mug_frame=False, verify=False,
+                 executor="local", progress=False, **_RUN_DEFAULTS, **asdict(MapParams()))
+"""render_split's option defaults: the map parameters' and the run configuration's own (defined once there)."""
 
 
 def render_split(dataset: str, root, split: str, priors, out, *, ray_address=None, log=None,
