@@ -16,6 +16,7 @@ def _tree(out):
     return {p.relative_to(out).as_posix(): file_sha256(p) for p in sorted(out.rglob("*_label.pkl"))}
 
 
+@pytest.mark.slow
 def test_ray_derived_labels_equal_local(tmp_path):
     root = F.copy_root(tmp_path / "data")
     for p in root.rglob("*_label.pkl"):

@@ -44,11 +44,8 @@ def test_detection_names_and_format_errors(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def synth_data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dets") / "data"
-    r = CliRunner().invoke(main, ["synth", "--out", str(root), "--scale", "tiny", "--layouts", "real275,wild6d"])
-    assert r.exit_code == 0, r.output
-    return root
+def synth_data(synth_tiny):
+    return synth_tiny  # the session's `ivfc synth --scale tiny` output (read-only)
 
 
 def test_synth_writes_detections_where_givepose_looks(synth_data):

@@ -54,6 +54,7 @@ def _baselines(clouds):
     return mean_chamfer(sphere, clouds), float(np.mean(singles)), float(np.min(singles))
 
 
+@pytest.mark.slow
 def test_chamfer_mean_prior_beats_sphere_and_every_instance(synth_clouds):
     from ivfc_tools.prior.chamfer import chamfer_mean_prior
 
@@ -66,6 +67,7 @@ def test_chamfer_mean_prior_beats_sphere_and_every_instance(synth_clouds):
         assert ours < 0.5 * sphere and ours < best_single, (c, ours, sphere, best_single)
 
 
+@pytest.mark.slow
 def test_spd_ae_prior_beats_sphere_and_a_random_instance(synth_clouds):
     from ivfc_tools.prior import spd_ae
 
@@ -83,6 +85,7 @@ def test_spd_ae_prior_beats_sphere_and_a_random_instance(synth_clouds):
         assert ours < sphere and ours < random_pick, (c, ours, sphere, random_pick, best_single)
 
 
+@pytest.mark.slow
 def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
     """End to end through build_priors (tiny AE, one category) to check wiring, checkpoint and report."""
     meshes = tmp_path / "m"
@@ -94,7 +97,8 @@ def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
         make_shape("can", rng).mesh.export(meshes / "can" / f"c{i}.obj")
     out = tmp_path / "P"
     build_priors(out, method="spd-ae", meshes=meshes, categories=("can",), epochs=40, progress=False,
-                 ae_n_in=256, ae_lr=1e-3, ae_batch=3, ae_emb=32, ae_width=0.125, allow_topology=True)
+                 ae_n_in=256, ae_lr=1e-3, ae_batch=3, ae_emb=32, ae_width=0.125, allow_topology=True,
+                 grid=0.008)  # coarse: this checks wiring, not fidelity
     ck = torch.load(out / "spd_ae.pt")
     assert ck["categories"] == ["can"] and ck["losses"][-1] < ck["losses"][0]
     rep = json.loads((out / "can" / "report.json").read_text())
@@ -107,11 +111,13 @@ def test_spd_ae_build_writes_checkpoint_and_reports(synth_clouds, tmp_path):
     assert rep["topology"]["genus"] == man["categories"]["can"]["genus"] and rep["topology"]["components"] >= 1
 
 
+@pytest.mark.slow
 def test_import_spd_all_six_pass_the_check(spd_priors):
     man = store.load_manifest(spd_priors)
     assert {c: man["categories"][c]["failures"] for c in ALL} == {c: [] for c in ALL}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("c", ALL)
 def test_import_spd_mesh_watertight_manifold_close(spd_priors, c):
     a = spd_priors
@@ -141,6 +147,7 @@ def _inside(mesh, q):
     return trimesh.proximity.signed_distance(mesh, np.asarray(q, dtype=np.float64)) > 0
 
 
+@pytest.mark.slow
 def test_import_spd_meshes_have_category_shape(spd_priors):
     """Open where the category is open: a bowl and a mug cup have an empty inside, a mug's handle a hole,
     a laptop is two thin plates (base and screen), a bottle is solid."""
@@ -168,6 +175,7 @@ def test_import_spd_meshes_have_category_shape(spd_priors):
     assert _inside(bottle, [[0, 0, 0]])[0]
 
 
+@pytest.mark.slow
 def test_import_spd_rebuild_is_bit_identical_and_mug_frame(spd_priors, tmp_path):
     from ivfc_tools.prior.build import import_spd_priors, load_spd_file
 
@@ -183,6 +191,7 @@ def test_import_spd_rebuild_is_bit_identical_and_mug_frame(spd_priors, tmp_path)
     assert store.manifest_hash(spd_priors) != store.manifest_hash(b)
 
 
+@pytest.mark.slow
 def test_bad_inputs_one_line_errors_and_skips(tmp_path):
     run = CliRunner().invoke
     # nothing usable: all broken meshes -> exit != 0, message names a file

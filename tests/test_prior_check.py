@@ -94,13 +94,14 @@ def _write(mesh, path):
     mesh.export(path)
 
 
+@pytest.mark.slow
 def test_failed_check_and_missing_category_exit_1_other_categories_written(tmp_path):
     """A torus given as 'bottle' (genus 1, expected 0) fails the check: exit 1, but its files and the manifest
     are written; --allow-topology accepts it with a warning. A requested category without meshes exits 1."""
     m = tmp_path / "m"
     for i in range(2):
         _write(trimesh.creation.torus(0.3, 0.12, major_sections=48, minor_sections=24), m / "bottle" / f"t{i}.obj")
-    args = ["--meshes", str(m), "--layout", "flat", "--method", "chamfer-mean", "--epochs", "30"]
+    args = ["--meshes", str(m), "--layout", "flat", "--method", "chamfer-mean", "--epochs", "30", "--grid", "0.008"]
     res = CliRunner().invoke(build_prior, args + ["--categories", "bottle", "--out", str(tmp_path / "A")])
     assert res.exit_code == 1, res.output
     assert "bottle: genus 1 (expected 0)" in res.output and "--allow-topology" in res.output

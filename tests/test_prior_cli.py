@@ -78,6 +78,7 @@ def _watertight(priors, cat, close=True):
         assert trimesh.proximity.closest_point(mesh, pts)[1].mean() < 0.02
 
 
+@pytest.mark.slow
 def test_a_category_without_usable_meshes_exits_1(flat_meshes, tmp_path):
     out = tmp_path / "P"
     r = CliRunner().invoke(build_prior, ["--meshes", str(flat_meshes), "--layout", "flat", "--categories",
@@ -90,6 +91,7 @@ def test_a_category_without_usable_meshes_exits_1(flat_meshes, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("method,recon", [("chamfer-mean", "open3d"), ("chamfer-mean", "pymeshlab"),
                                           ("spd-ae", "open3d")])
+@pytest.mark.slow
 def test_built_consensus_is_watertight_and_manifold(flat_meshes, tmp_path, method, recon):
     pytest.importorskip("pymeshlab") if recon == "pymeshlab" else None
     out = tmp_path / "P"

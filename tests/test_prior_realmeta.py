@@ -66,6 +66,7 @@ def test_every_model_used_or_unassigned_with_a_reason(tmp_path):
     assert "--category-map" in why["teapot_norm.obj"]
 
 
+@pytest.mark.slow
 def test_cli_dataset_root_and_category_map_precedence(tmp_path):
     root = _tree(tmp_path / "NOCS")
     cmap = tmp_path / "map.json"

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import trimesh
 from click.testing import CliRunner
 
@@ -68,6 +69,7 @@ def _big_can(scale: float = 250.0) -> trimesh.Trimesh:
     return can
 
 
+@pytest.mark.slow
 def test_cli_warns_naming_the_files_and_strict_exits_1(tmp_path):
     """flat layout: a can stored in hundreds of units and a z-up mug are used with a warning naming the file
     (console, manifest, report); --strict stops before writing anything."""
@@ -75,7 +77,7 @@ def test_cli_warns_naming_the_files_and_strict_exits_1(tmp_path):
     _write(_big_can(), m / "can" / "big.obj")
     _write(_mug("z"), m / "mug" / "zup.obj")
     _write(_mug("y"), m / "mug" / "yup.obj")
-    args = ["--meshes", str(m), "--layout", "flat", "--method", "chamfer-mean", "--epochs", "5",
+    args = ["--meshes", str(m), "--layout", "flat", "--method", "chamfer-mean", "--epochs", "5", "--grid", "0.016",
             "--categories", "can,mug"]
     res = CliRunner().invoke(build_prior, args + ["--strict", "--out", str(tmp_path / "S")])
     assert res.exit_code == 1
@@ -96,7 +98,7 @@ def test_unnormalized_camera_layout_model_is_a_clear_error(tmp_path):
     far outside the NOCS cube, stops the build with a one-line error instead of exhausting memory."""
     _write(_big_can(), tmp_path / "obj_models" / "train" / SYNSETS["can"] / "big" / "model.obj")
     args = ["--meshes", str(tmp_path), "--layout", "nocs-camera", "--method", "chamfer-mean", "--epochs", "5",
-            "--categories", "can", "--out", str(tmp_path / "P")]
+            "--grid", "0.016", "--categories", "can", "--out", str(tmp_path / "P")]
     res = CliRunner().invoke(build_prior, args + ["--strict"])
     assert res.exit_code == 1 and "big/model.obj: extent" in res.output and "used as is" in res.output, res.output
     res = CliRunner().invoke(build_prior, args)

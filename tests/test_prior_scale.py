@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 from click.testing import CliRunner
 
@@ -17,6 +18,7 @@ def _spheres(m, k=256, seed=0):
     return d * rng.uniform(0.15, 0.4, (m, 1, 1)) + rng.uniform(-0.03, 0.03, (m, 1, 3))
 
 
+@pytest.mark.slow
 def test_minibatch_chamfer_mean_matches_full_batch_and_beats_an_instance():
     clouds = _spheres(48)
     mini = chamfer.chamfer_mean_prior(clouds, n_points=256, iters=200, batch=8)

@@ -48,6 +48,7 @@ def _keep(m, sel):
     return trimesh.Trimesh(m.vertices, m.faces[sel(m.triangles_center)], process=False)
 
 
+@pytest.mark.slow
 def test_mug_with_a_small_handle_keeps_it():
     """A mug (open cup: outer wall, inner wall, bottom, rim) whose handle is ~3 % of the area, seen only through
     1024 surface samples: the consensus mesh has genus 1 and stays within the tolerance of the samples."""
@@ -72,6 +73,7 @@ def test_mug_with_a_small_handle_keeps_it():
     assert mesh.bounds[1, 0] == pytest.approx(0.478, abs=0.015)
 
 
+@pytest.mark.slow
 def test_can_with_thin_lids_is_closed():
     """A closed cylinder's samples (lids are zero-thickness discs): every vertical ray through a lid hits the mesh
     exactly twice (top and bottom), i.e. no hole in either lid."""

@@ -407,6 +407,7 @@ def test_eval_on_hostile_shards(name, trained, base, tmp_path):
                         shard, why)
 
 
+@pytest.mark.slow
 def test_export_and_build_prior_on_a_full_disk(base, tmp_path):
     from ivfc_tools.data import SPD_MEAN_POINTS
 

@@ -90,6 +90,7 @@ def _consistent(priors: Path) -> bool:
     return all(file_sha256(priors / c / f) == h for c, e in man["categories"].items() for f, h in e["files"].items())
 
 
+@pytest.mark.slow
 def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
     """build-prior over an existing PRIORS (other --grid: other meshes), killed 0.3 s after its start and
     at 0.5, 0.8 and 1.1 times the first build's duration (while it writes its meshes), leaves the old tree byte for
@@ -103,11 +104,11 @@ def test_kill_of_build_prior_leaves_old_or_new_priors(tmp_path):
 
     priors = tmp_path / "PRIORS"
     args = ["build-prior", "--method", "import-spd", "--spd-file", str(SPD_MEAN_POINTS), "--out", str(priors),
-            "--categories", "bowl,mug"]
+            "--categories", "bowl,mug", "--grid", "0.008"]
     t0 = time.monotonic()
-    r = CliRunner().invoke(main, [*args, "--grid", "0.008"])
+    r = CliRunner().invoke(main, [*args[:-1], "0.016", "--allow-topology"])  # coarse: fast, genus not kept
     assert r.exit_code == 0, r.output
-    took = time.monotonic() - t0   # the rebuild (default, finer grid, plus start-up) takes longer: kills fall inside
+    took = time.monotonic() - t0   # the rebuild (finer grid, plus start-up) takes longer: kills fall inside
     old = tree(priors)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     outcomes = []

@@ -17,12 +17,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def synth(tmp_path_factory):
+def synth(tmp_path_factory, synth_tiny):
+    """(output folder, the session's synth tiny data (read-only), test priors)."""
     root = tmp_path_factory.mktemp("scale")
-    data = root / "data"
-    r = subprocess.run([sys.executable, "-m", "ivfc_tools.cli", "synth", "--out", str(data), "--scale", "tiny",
-                        "--layouts", "real275", "--seed", "1"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
+    data = synth_tiny
     from helpers.render_fixtures import write_priors
 
     priors = write_priors(root / "PRIORS", cv.CATEGORIES)
@@ -64,6 +62,7 @@ def single(synth):
     return out
 
 
+@pytest.mark.slow
 def test_plan_then_concurrent_partitions_equal_single_run(synth, single):
     """3 array tasks (index from SLURM_ARRAY_TASK_ID) started together on one OUT after --plan-only: each reads
     only its shards' frames; the shards and manifest.json equal the single run's, no parts or temp files left."""
@@ -96,6 +95,7 @@ def test_plan_then_concurrent_partitions_equal_single_run(synth, single):
     assert "1 of" in _error(r) and plan["shards"][1]["name"] in _error(r)
 
 
+@pytest.mark.slow
 def test_finalize_merges_parts_without_rehashing(synth, single, tmp_path):
     """Two partitions run one after the other without a plan; a stale part of an older partitioning is removed
     by the finalizing task; a shard whose recorded size no longer matches counts as missing."""
@@ -126,6 +126,7 @@ def _umask():
     return m
 
 
+@pytest.mark.slow
 def test_symlinked_root_with_trailing_slash_resumes(synth, single, tmp_path):
     root, data, priors = synth
     out = tmp_path / "o"
@@ -138,6 +139,7 @@ def test_symlinked_root_with_trailing_slash_resumes(synth, single, tmp_path):
     assert _tars(out) == _tars(single)
 
 
+@pytest.mark.slow
 def test_mixed_compressor_resume_and_finalize_refused(synth, tmp_path):
     """A machine whose PNG compressor differs (the deflate wheel missing: Python's zlib) must not resume or
     finish a render begun with the wheel: one-line errors, nothing written."""
@@ -206,6 +208,7 @@ def test_shard_index_from_array_environment(monkeypatch):
     assert _env_shard_index() == 2
 
 
+@pytest.mark.slow
 def test_plan_with_other_options_is_refused(synth, tmp_path):
     root, data, priors = synth
     out = tmp_path / "o"
@@ -215,6 +218,7 @@ def test_plan_with_other_options_is_refused(synth, tmp_path):
     assert not list(out.glob("*.tar"))
 
 
+@pytest.mark.slow
 def test_ray_executor_equals_local_run(synth, single, tmp_path):
     """A local Ray with 2 CPUs, one task per shard: the same shards and manifest as the local run."""
     ray = pytest.importorskip("ray")

@@ -78,6 +78,7 @@ def test_cli_errors_are_one_line(synth, tmp_path):
     assert r.exit_code != 0 and "Traceback" not in r.output
 
 
+@pytest.mark.slow
 def test_cli_export_givepose_paths_and_encoding(synth, tmp_path):
     from ivfc_tools.datasets import open_dataset
     from ivfc_tools.render.cli import export

@@ -235,6 +235,7 @@ def test_wild6d(data):
     assert set(dets) == {1.0, -1.0}
 
 
+@pytest.mark.slow
 def test_deterministic_and_overwrite(data, tmp_path):
     """A camera25-only run with the same seed, over a non-empty dir with --overwrite, gives the same bytes."""
     out = tmp_path / "again"

@@ -110,6 +110,7 @@ def test_train_refuses_an_existing_checkpoint_and_loss_drops(data, tmp_path):
     assert cfg["iters_per_epoch"] == 2 and cfg["total_iters"] == 100 and cfg["model"]["oracle"] == "ivfc"
 
 
+@pytest.mark.slow
 def test_paper_preset_trains_one_iteration_on_cpu(data, tmp_path):
     """--preset paper as it is (ConvNeXt-base, the official DCAE and heads at full width, Ranger2020 with weight
     decay 0) for one iteration, at a 64 px input and batch 2 to stay fast on CPU."""
@@ -131,6 +132,7 @@ def test_paper_preset_trains_one_iteration_on_cpu(data, tmp_path):
     assert math.isfinite(rec["total"]) and rec["total"] > 0
 
 
+@pytest.mark.slow
 def test_eval_writes_valid_pkls_the_metrics_accept(data, tmp_path):
     train_shards, test_shards = data
     run = T.train(_cfg(train_shards, tmp_path / "run", iters=2), progress=False)
