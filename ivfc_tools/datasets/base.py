@@ -88,6 +88,10 @@ class Frame:
 
 
 # ------------------------------------------------------------------------------------------------ readers
+NOT_IN_MASK = "not visible in the mask"
+"""The reason text (a suffix) of a 'filter' skip for an object the meta/annotation lists but the mask has no pixel
+of: such objects are never label rows (SPD's labels come from the mask), so exports do not count them as missing."""
+
 SKIP_KINDS = ("error", "filter", "unlabelled", "fixed")
 """Kinds of :class:`Skip`: 'error' (broken/inconsistent input), 'filter' (dropped by an SPD filter, or not
 visible), 'unlabelled' (no label source for the frame), 'fixed' (kept, but repaired; see the reason)."""

@@ -23,7 +23,7 @@ import numpy as np
 from .. import conventions as cv
 from . import derive as dv
 from . import labels as lb
-from .base import Dataset, Frame, Instance, mask_stats, natural_key
+from .base import NOT_IN_MASK, Dataset, Frame, Instance, mask_stats, natural_key
 from .io import DatasetError, image_size, read_coord, read_depth, read_extents_txt, read_mask, read_meta
 from .layout import CAMERA25, NOCS_COLOR_SUFFIX, REAL275, NocsLayout, cache_label_path, nocs_frame_files
 
@@ -130,7 +130,7 @@ class NocsDataset(Dataset):
         if lab is None:
             return None
         for inst in sorted(set(i for i in meta if meta[i][1] != 0) - present):
-            self._skip(f"{P['mask']}#{inst}", f"instance in {P['meta'].name} not visible in the mask", "filter")
+            self._skip(f"{P['mask']}#{inst}", f"instance in {P['meta'].name} {NOT_IN_MASK}", "filter")
         for inst_id, reason, kind in lab.get("skipped", []):
             self._skip(f"{P['mask']}#{inst_id}", reason, kind)
         mug_framed = bool(lab.get("mug_meta_applied", self.labels_in_mug_frame if source == "label" else False))

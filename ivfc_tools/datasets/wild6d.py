@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import conventions as cv
 from . import layout as lay
-from .base import Dataset, Frame, Instance, mask_stats, natural_key
+from .base import NOT_IN_MASK, Dataset, Frame, Instance, mask_stats, natural_key
 from .io import DatasetError, image_size, read_depth, read_json, read_lines, read_mask, read_pkl
 from .nocs import MIN_DEPTH_PIXELS
 
@@ -128,7 +128,7 @@ class Wild6DDataset(Dataset):
         st = mask_stats(ids, [1], depth > 0, cv.MASK_BACKGROUND)[0].get(1)
         instances = []
         if st is None:
-            self._skip(where, "object not visible in the mask", "filter")
+            self._skip(where, f"object {NOT_IN_MASK}", "filter")
         else:
             box, n_valid = st.box, st.valid
             if n_valid < MIN_DEPTH_PIXELS:

@@ -33,6 +33,7 @@ import numpy as np
 from PIL import Image
 
 from .. import conventions as cv
+from ..datasets.base import NOT_IN_MASK
 from ..errors import IvfcError
 from ..fsutil import write_bytes
 from ..procpool import OrderedWorkers
@@ -87,7 +88,7 @@ def missing_labels(frames, reader_skipped=()) -> list[str]:
     for sk in reader_skipped:
         path, reason = sk[0], sk[1]
         mask, sep, inst_id = str(path).rpartition("#")
-        if sep and mask in by_mask and "not visible in the mask" not in reason:
+        if sep and mask in by_mask and not reason.endswith(NOT_IN_MASK):
             out.append(f"{by_mask[mask].frame} instance {inst_id}: {reason}")
     return out
 
