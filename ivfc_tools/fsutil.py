@@ -23,6 +23,13 @@ def _umask() -> int:
     return mask
 
 
+def _host_tag() -> str:
+    """8 hex digits naming this host in temporary names (a pid is only meaningful on its own host)."""
+    import socket
+
+    return hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+
+
 @contextlib.contextmanager
 def atomic_path(path, *, fsync: bool = False) -> Iterator[Path]:
     """Yield a fresh temporary path beside ``path``; on a clean exit it is renamed onto ``path``.
@@ -30,7 +37,7 @@ def atomic_path(path, *, fsync: bool = False) -> Iterator[Path]:
     For writers that want a file name (``torch.save``, PIL, tarfile). The parent folder must exist.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}-{_host_tag()}-", suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
     try:
@@ -109,6 +116,22 @@ def pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def remove_dead_temps(folder, recursive: bool = False) -> list[Path]:
+    """Remove the temporary files of :func:`atomic_path` (``.<name>.<pid>-<host tag>-<random>.tmp``) in ``folder``
+    (and its subfolders if ``recursive``) whose writer was killed before renaming them: written on this host
+    by a process that is gone. Other hosts' files (a shared file system) and live writers' are kept."""
+    import re
+
+    pattern = re.compile(rf"^\..+\.(\d+)-{_host_tag()}-[^.]+\.tmp$")
+    gone = []
+    for p in (Path(folder).rglob if recursive else Path(folder).glob)(".*.tmp"):
+        m = pattern.match(p.name)
+        if m and int(m.group(1)) != os.getpid() and not pid_alive(int(m.group(1))) and p.is_file():
+            p.unlink(missing_ok=True)
+            gone.append(p)
+    return gone
 
 
 def remove_dead_leftovers(folder, prefix: str) -> list[Path]:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Iterator
 
 from .errors import IvfcError
+from .fsutil import remove_dead_temps
 
 LOCK_NAME = ".lock"
 
@@ -69,6 +70,7 @@ def hold(out, shared: bool = False) -> Iterator[Path]:
                 os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
         except OSError as e:
             raise _cannot(path, e) from None
+        remove_dead_temps(out)  # what a killed run's atomic writes left behind
         yield out
     finally:
         try:  # the last holder removes the file (a shared one only if it can take it exclusively now)

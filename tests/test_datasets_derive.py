@@ -115,8 +115,17 @@ def test_labels_cli_writes_and_resumes(unlabelled, tmp_path):
         s, R, t = truth[("camera25", "train", "00000/0000")][inst_id]
         assert np.linalg.norm(lab["translations"][i] - t) < 0.003
     files[1].unlink()
+    import subprocess
+    import sys
+
+    from ivfc_tools.fsutil import _host_tag
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()  # a label write cut by a kill -9 (fsutil.atomic_path's temporary name, a dead writer)
+    cut = files[1].parent / f".{files[1].name}.{gone.pid}-{_host_tag()}-x.tmp"
+    cut.write_bytes(b"half a pickle")
     res = runner.invoke(datasets_cli, args + ["--workers", "2"])
     assert res.exit_code == 0 and "written 1" in res.output and "resumed 2" in res.output
+    assert not cut.exists()
     # test split: labels from gts (matched), no derivation needed
     res = runner.invoke(datasets_cli, ["labels", "--dataset", "real275", "--root", str(unlabelled), "--split",
                                        "test", "--out", str(out)])

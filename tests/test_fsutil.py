@@ -63,3 +63,34 @@ def test_cli_turns_an_ivfc_error_into_one_line(tmp_path):
     assert res.exit_code != 0
     assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
     assert "junk.exr" in res.output
+
+
+def test_a_killed_writers_temporary_is_swept_by_the_next_run(tmp_path):
+    """kill -9 inside an atomic write leaves its hidden temporary; the next holder of OUT's lock removes it, and
+    keeps the temporaries of live writers and of other hosts (a shared file system)."""
+    import signal
+    import subprocess
+    import sys
+
+    from ivfc_tools import outlock
+
+    out = tmp_path / "OUT"
+    out.mkdir()
+    code = ("import sys, time\nfrom ivfc_tools import fsutil\n"
+            "with fsutil.atomic_open(sys.argv[1]) as f:\n    f.write(b'half'); f.flush(); print('in', flush=True)\n"
+            "    time.sleep(60)\n")
+    p = subprocess.Popen([sys.executable, "-c", code, str(out / "manifest.json")], stdout=subprocess.PIPE)
+    assert p.stdout.readline() == b"in\n"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    (dead,) = out.glob(".manifest.json.*.tmp")
+    assert dead.name.startswith(f".manifest.json.{p.pid}-")
+    other_host = out / f".params.json.{p.pid}-00000000-abc.tmp"
+    other_host.write_bytes(b"a writer on another node")
+    with fsutil.atomic_open(out / "plan.json") as f:  # a live writer (this process)
+        f.write(b"{}")
+        (live,) = out.glob(".plan.json.*.tmp")
+        with outlock.hold(out):
+            pass
+        assert live.exists()
+    assert not dead.exists() and other_host.exists() and (out / "plan.json").read_bytes() == b"{}"

@@ -431,7 +431,14 @@ def test_export_and_build_prior_on_a_full_disk(base, tmp_path):
 
 def test_resume_removes_a_checkpoint_write_cut_by_a_kill(trained, base, tmp_path):
     run = shutil.copytree(trained, tmp_path / "run")
-    cut = run / ".checkpoint.pt.k1ll3d.tmp"
+    import subprocess
+    import sys
+
+    from ivfc_tools.fsutil import _host_tag
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    cut = run / f".checkpoint.pt.{gone.pid}-{_host_tag()}-k1ll3d.tmp"  # fsutil.atomic_path's name, a dead writer
     cut.write_bytes(b"PK\x03\x04 half a zip")
     _ok(["train", "--shards", base[2], "--out", run, "--iters", "3", "--batch-size", "2", "--quiet", "--resume"])
     assert not cut.exists() and sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "config.json",

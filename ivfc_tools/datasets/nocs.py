@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import conventions as cv
+from ..fsutil import remove_dead_temps
 from . import derive as dv
 from . import labels as lb
 from .base import NOT_IN_MASK, Dataset, Frame, Instance, mask_stats, natural_key
@@ -335,6 +336,9 @@ def cache_labels(ds: NocsDataset, *, progress: bool = True, workers: int = 1) ->
     if ds.cache_dir is None:
         raise DatasetError(ds.split_dir, "cache_labels needs a cache_dir")
     ds.skipped = []
+    split_cache = Path(ds.cache_dir) / ds.rel_split
+    if split_cache.is_dir():
+        remove_dead_temps(split_cache, recursive=True)  # label writes cut by a killed run
     counts = dict.fromkeys(("written", "resumed", "has_label_pkl", "unlabelled", "failed"), 0)
     names = ds.list_frames()
     pool = None

@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from ..errors import IvfcError, one_line
-from ..fsutil import atomic_path, write_text
+from ..fsutil import atomic_path, remove_dead_temps, write_text
 from ..safeload import UnsafePickleError
 from . import distributed
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
@@ -333,8 +333,7 @@ def _train(cfg: TrainConfig, d: distributed.Dist, stop: StopRequest, progress: b
         run.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise TrainError(f"{run}: cannot create ({e.strerror or one_line(e)})") from None
-    for tmp in run.glob(f".{CHECKPOINT}.*.tmp"):  # a checkpoint write cut by a kill (fsutil.atomic_path's name)
-        tmp.unlink(missing_ok=True)
+    remove_dead_temps(run)  # a checkpoint (or log) write cut by a kill
     device = d.device
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
