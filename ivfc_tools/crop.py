@@ -3,9 +3,13 @@
 A crop box (x0, y0, side) is a square in continuous source-pixel coordinates (pixel (u, v) spans [u, u+1), its
 centre at u + 0.5). A crop grid of ``size`` pixels maps crop pixel centre j + 0.5 to source x = x0 + (j + 0.5)/sc
 with sc = size / side; its camera is K' = S K with fx' = fx sc, cx' = (cx - x0) sc (same for y).
+
+The stored RGB crop (:func:`crop_rgb`) is the source's own pixels over the smallest pixel-aligned square holding
+the box when that square is at most ``size`` px wide (no resampling), else the box resampled down to ``size``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +57,43 @@ def crop_box(bbox_xyxy, pad: float) -> CropBox:
     side = pad * max(w, h)
     cx, cy = (x1 + x2) / 2.0, (y1 + y2) / 2.0
     return CropBox(cx - side / 2.0, cy - side / 2.0, side)
+
+
+def pixel_box(box: CropBox) -> CropBox:
+    """The smallest square of whole source pixels holding ``box``: x0 = floor(box.x0), y0 = floor(box.y0), side
+    the larger of ceil(x0 + side) - x0 along x and y (an integer)."""
+    x0, y0 = math.floor(box.x0), math.floor(box.y0)
+    side = max(math.ceil(box.x0 + box.side) - x0, math.ceil(box.y0 + box.side) - y0)
+    return CropBox(float(x0), float(y0), float(side))
+
+
+def crop_window(img: np.ndarray, box: CropBox) -> np.ndarray:
+    """The source pixels of a pixel-aligned box (:func:`pixel_box`) -> (side, side[, c]) copy, 0 outside the
+    image: the box's crop grid at scale 1 sampled at its pixel centres (what :func:`crop_nearest` and
+    :func:`crop_bilinear_reference` give there), without resampling."""
+    H, W = img.shape[:2]
+    x0, y0, n = int(box.x0), int(box.y0), int(box.side)
+    if (x0, y0, n) != (box.x0, box.y0, box.side):
+        raise ValueError(f"crop_window needs a pixel-aligned box, got {box}")
+    out = np.zeros((n, n) + img.shape[2:], img.dtype)
+    xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + n, W), min(y0 + n, H)
+    if xa < xb and ya < yb:
+        out[ya - y0:yb - y0, xa - x0:xb - x0] = img[ya:yb, xa:xb]
+    return out
+
+
+def crop_rgb(rgb: np.ndarray, box: CropBox, size: int) -> tuple[np.ndarray, CropBox]:
+    """The stored RGB crop of ``box`` (H, W, 3) uint8 -> (crop (n, n, 3) uint8, the box its n x n grid covers).
+
+    If the pixel-aligned square holding the box (:func:`pixel_box`) is at most ``size`` px wide: the source
+    pixels themselves (:func:`crop_window`, n = its side, black outside the image), so a later crop of the
+    stored RGB samples the frame as a crop of the frame would; else ``box`` resampled down to n = ``size``
+    (:func:`crop_bilinear`). Either way the crop camera is ``grid_box.K(K, n)``.
+    """
+    pb = pixel_box(box)
+    if pb.side <= size:
+        return crop_window(rgb, pb), pb
+    return crop_bilinear(rgb, box, size), box
 
 
 def crop_nearest(img: np.ndarray, box: CropBox, size: int, fill=0) -> np.ndarray:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import conventions as cv
-from ..crop import CropBox, crop_bilinear, crop_box, crop_nearest
+from ..crop import CropBox, crop_box, crop_nearest, crop_rgb
 from ..datasets.base import Frame, Instance
 from ..shards.sample import CropMeta, Sample, SampleMeta
 from .rays import PosedRays
@@ -34,8 +34,10 @@ def model_surface_points(mesh, n: int = N_POINTS) -> np.ndarray:
 @dataclass(frozen=True)
 class MapParams:
     """Render parameters of every sample (the CLI defaults). pad 2.5 holds every train-time DZI crop (at most
-    2 x (0.25 + 1.875 / 2) = 2.375 x max(w, h) wide about the bbox centre); rgb_size 576 >= 256 x 2.5 / 1.125
-    keeps the stored RGB at least as dense as a 256 px input of the smallest DZI crop (1.125 x max(w, h))."""
+    2 x (0.25 + 1.875 / 2) = 2.375 x max(w, h) wide about the bbox centre). rgb_size is the largest stored RGB
+    side: a crop whose pixel square is smaller is stored at the source's own pixels (crop.crop_rgb); a larger
+    one is resampled down to 576 >= 256 x 2.5 / 1.125 px, at least as dense as a 256 px input of the smallest
+    DZI crop (1.125 x max(w, h))."""
 
     map_size: int = 128
     rgb_size: int = 576
@@ -61,12 +63,14 @@ def ball_coords(radius: float, s: float, R: np.ndarray, t: np.ndarray, K: np.nda
 
 
 def sample_meta(frame: Frame, inst: Instance, box: CropBox, params: MapParams, has_nocs: bool,
-                visib_fract: float | None) -> SampleMeta:
-    """The sample's metadata (its JSON member): pose, camera, boxes and crop cameras of ``inst`` in ``frame``."""
+                visib_fract: float | None, rgb_box: CropBox, rgb_size: int) -> SampleMeta:
+    """The sample's metadata (its JSON member): pose, camera, boxes and crop cameras of ``inst`` in ``frame``
+    (maps over ``box`` at map_size, the RGB over ``rgb_box`` at ``rgb_size``, as crop.crop_rgb gave them)."""
     f64 = np.float64
-    crop = CropMeta(box_xyxy=tuple(float(v) for v in box.xyxy), map_size=params.map_size, rgb_size=params.rgb_size,
+    crop = CropMeta(box_xyxy=tuple(float(v) for v in box.xyxy), map_size=params.map_size, rgb_size=int(rgb_size),
                     K_map=np.asarray(box.K(frame.K, params.map_size), f64),
-                    K_rgb=np.asarray(box.K(frame.K, params.rgb_size), f64))
+                    K_rgb=np.asarray(rgb_box.K(frame.K, rgb_size), f64),
+                    rgb_box_xyxy=tuple(float(v) for v in rgb_box.xyxy))
     return SampleMeta(
         key=cv.sample_key(frame.frame, inst.index), dataset=frame.dataset, split=frame.split, frame=frame.frame,
         index=int(inst.index), instance_id=int(inst.instance_id), class_id=int(inst.class_id),
@@ -110,7 +114,7 @@ def render_instance(backend, frame: Frame, inst: Instance, color: np.ndarray, id
     for cname, m in zip(cv.MASK_CHANNELS, (m_nocs, m_ivfc, m_ball, vis)):
         ch[cname] = m  # bool (the EXR writer stores it as half 0/1)
     ch[cv.DEPTH_CHANNEL] = depth
-    rgb = crop_bilinear(color, box, params.rgb_size)
+    rgb, rgb_box = crop_rgb(color, box, params.rgb_size)
     visib = float((vis & m_nocs).sum() / m_nocs.sum()) if model_key is not None and m_nocs.any() else None
-    return Sample(sample_meta(frame, inst, box, params, model_key is not None, visib), ch, rgb,
+    return Sample(sample_meta(frame, inst, box, params, model_key is not None, visib, rgb_box, rgb.shape[0]), ch, rgb,
                   None if points is None or model_key is None else np.asarray(points, np.float32))

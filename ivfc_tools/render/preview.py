@@ -96,6 +96,21 @@ def _panel(img: np.ndarray, nearest: bool):
     return Image.fromarray(_to_u8(img)).resize((CELL, CELL), Image.NEAREST if nearest else Image.BILINEAR)
 
 
+def rgb_panel(rgb: np.ndarray, meta: SampleMeta, side: int = CELL):
+    """The stored RGB crop (n, n, 3) uint8 as a ``side`` x ``side`` PIL image over the maps' crop box
+    (``crop.box_xyxy``; the RGB covers ``crop.rgb_box``, which differs where it was stored at the source's own
+    pixels), bilinear."""
+    from PIL import Image
+
+    img = Image.fromarray(rgb)
+    bx1, by1, bx2, _ = meta.crop.box_xyxy
+    rx1, ry1, rx2, _ = meta.crop.rgb_box
+    k = rgb.shape[1] / (rx2 - rx1)  # stored RGB px per source px
+    a = (bx2 - bx1) / side * k  # cell px -> source px -> stored RGB px
+    return img.transform((side, side), Image.AFFINE, (a, 0.0, (bx1 - rx1) * k, 0.0, a, (by1 - ry1) * k),
+                         resample=Image.BILINEAR)
+
+
 def box_in_crop(meta: SampleMeta, side: int) -> tuple[float, float, float, float]:
     """The sample's ``bbox_xyxy`` (source px) in the pixels of a ``side`` x ``side`` image of its crop box."""
     cx1, cy1, cx2, cy2 = meta.crop.box_xyxy
@@ -151,7 +166,7 @@ def contact_sheet(path, out, n: int = 16) -> int:
     for r, (ch, meta, rgb) in enumerate(rows):
         y = _HEAD_H + r * (CELL + _GAP)
         size = ch["mask.nocs"].shape[0]
-        panels = [_panel(rgb if rgb is not None else np.zeros((size, size, 3)), nearest=False)]
+        panels = [_panel(np.zeros((size, size, 3)), nearest=False) if rgb is None else rgb_panel(rgb, meta)]
         panels += [_panel(coord_image(ch, m), nearest=True) for m in cv.COORD_MAPS]
         panels.append(_panel(mask_image(ch), nearest=True))
         for c, im in enumerate(panels):

@@ -34,9 +34,13 @@ def _array(v, shape: tuple[int, ...], name: str) -> np.ndarray:
 class CropMeta:
     """The stored crop of a sample.
 
-    box_xyxy : (4,) float, the square crop box in source pixels (x2/y2 exclusive, continuous coordinates)
+    box_xyxy : (4,) float, the square crop box of the maps in source pixels (x2/y2 exclusive, continuous
+               coordinates)
     map_size : side (px) of the stored maps; rgb_size : side (px) of the stored RGB crop
-    K_map, K_rgb : (3, 3) float64 intrinsics of the crop camera at map_size / rgb_size
+    K_map, K_rgb : (3, 3) float64 intrinsics of the crop camera of the maps / of the RGB crop
+    rgb_box_xyxy : (4,) float, the square the RGB crop covers: ``box_xyxy`` when it was resampled to rgb_size,
+               else whole source pixels at scale 1 (crop.crop_rgb); None (shards that do not record it) reads
+               as ``box_xyxy``
     """
 
     box_xyxy: tuple[float, float, float, float]
@@ -44,18 +48,26 @@ class CropMeta:
     rgb_size: int
     K_map: np.ndarray
     K_rgb: np.ndarray
+    rgb_box_xyxy: tuple[float, float, float, float] | None = None
+
+    @property
+    def rgb_box(self) -> tuple[float, float, float, float]:
+        """The square (x1, y1, x2, y2) source px that the RGB crop covers."""
+        return self.box_xyxy if self.rgb_box_xyxy is None else self.rgb_box_xyxy
 
     def to_dict(self) -> dict:
         return {"box_xyxy": [float(v) for v in self.box_xyxy], "map_size": int(self.map_size),
-                "rgb_size": int(self.rgb_size), "K_map": _mat(self.K_map), "K_rgb": _mat(self.K_rgb)}
+                "rgb_size": int(self.rgb_size), "K_map": _mat(self.K_map), "K_rgb": _mat(self.K_rgb),
+                "rgb_box_xyxy": [float(v) for v in self.rgb_box]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "CropMeta":
-        box = tuple(float(v) for v in d["box_xyxy"])
-        if len(box) != 4:
-            raise ValueError(f"crop.box_xyxy has {len(box)} values, expected 4")
-        return cls(box, int(d["map_size"]), int(d["rgb_size"]), _array(d["K_map"], (3, 3), "crop.K_map"),
-                   _array(d["K_rgb"], (3, 3), "crop.K_rgb"))
+        boxes = [tuple(float(v) for v in d[k]) for k in ("box_xyxy", "rgb_box_xyxy") if k in d]
+        for k, b in zip(("box_xyxy", "rgb_box_xyxy"), boxes):
+            if len(b) != 4:
+                raise ValueError(f"crop.{k} has {len(b)} values, expected 4")
+        return cls(boxes[0], int(d["map_size"]), int(d["rgb_size"]), _array(d["K_map"], (3, 3), "crop.K_map"),
+                   _array(d["K_rgb"], (3, 3), "crop.K_rgb"), boxes[1] if len(boxes) > 1 else None)
 
 
 @dataclass(frozen=True)
