@@ -4,8 +4,8 @@
 
 Decodes the shard's ``rgb.png`` members back to their 'Up'-filtered rows (what shards.writer.encode_png_rgb
 compresses) and compresses them with each candidate at level 1 (isal also at 0): Python's zlib, libdeflate (the
-``deflate`` wheel), ISA-L (``isal``), zlib-ng (``zlib-ng``). Prints ms per crop and kB per crop. Candidates
-whose wheel is missing are left out.
+``deflate`` wheel), ISA-L (``isal``), zlib-ng (``zlib-ng``; also with the RLE strategy, what the writer uses).
+Prints ms per crop and kB per crop. Candidates whose wheel is missing are left out.
 """
 from __future__ import annotations
 
@@ -39,6 +39,12 @@ def candidates() -> dict:
         from zlib_ng import zlib_ng
 
         out["zlib-ng 1"] = lambda d: zlib_ng.compress(d, 1)
+
+        def rle(d):
+            c = zlib_ng.compressobj(1, zlib_ng.DEFLATED, 15, 8, zlib_ng.Z_RLE)
+            return c.compress(d) + c.flush()
+
+        out["zlib-ng 1 rle (used)"] = rle
     except ImportError:
         pass
     return out

@@ -110,7 +110,7 @@ def test_finalize_merges_parts_without_rehashing(synth, single, tmp_path):
     assert (out / "manifest.json").read_bytes() == (single / "manifest.json").read_bytes()
     man = json.loads((out / "manifest.json").read_text())
     assert {s["compressor"] for s in man["shards"]} == {man["versions"]["deflate"]}
-    assert "deflate wheel" in man["versions"]["deflate"]
+    assert "zlib-ng" in man["versions"]["deflate"]
     state = out / ".ivfc-render" / man["shards"][0]["name"].replace(".tar", ".tar.json")
     for p in [out / "manifest.json", out / ".ivfc-render" / "params.json", state]:
         assert p.stat().st_mode & 0o777 == 0o666 & ~_umask(), p
@@ -139,8 +139,8 @@ def test_symlinked_root_with_trailing_slash_resumes(synth, single, tmp_path):
 
 
 def test_mixed_compressor_resume_and_finalize_refused(synth, tmp_path):
-    """A machine whose PNG compressor differs (the deflate wheel missing: Python's zlib) must not resume or
-    finish a render begun with the wheel: one-line errors, nothing written."""
+    """A machine whose compressor differs (the zlib-ng wheel missing: libdeflate) must not resume or finish a
+    render begun with the wheel: one-line errors, nothing written."""
     root, data, priors = synth
     out = tmp_path / "o"
     _ivfc(_args(data, priors, out))
@@ -148,20 +148,20 @@ def test_mixed_compressor_resume_and_finalize_refused(synth, tmp_path):
     last = sorted(_tars(out))[-1]
     (out / last).unlink()
     before = _tars(out)
-    r = _ivfc(_args(data, priors, out, "--resume"), env={"IVFC_NO_LIBDEFLATE": "1"}, check=False)
+    r = _ivfc(_args(data, priors, out, "--resume"), env={"IVFC_NO_ZLIB_NG": "1"}, check=False)
     assert "compressor" in _error(r) and last not in _error(r)
     assert _tars(out) == before and not (out / "manifest.json").exists()
     # partitions: the second one, written with zlib, cannot be merged with the first
     out2 = tmp_path / "o2"
     _ivfc(_args(data, priors, out2, "--num-shards", "2", "--shard-index", "0"))
-    r = _ivfc(_args(data, priors, out2, "--num-shards", "2", "--shard-index", "1"), env={"IVFC_NO_LIBDEFLATE": "1"},
+    r = _ivfc(_args(data, priors, out2, "--num-shards", "2", "--shard-index", "1"), env={"IVFC_NO_ZLIB_NG": "1"},
               check=False)
-    assert "compressor" in _error(r) and "zlib 1." in _error(r)
+    assert "compressor" in _error(r) and "libdeflate" in _error(r)
     assert len(_tars(out2)) == 2 and not (out2 / "manifest.json").exists()  # refused before rendering
-    # a finalize over shards of two compressors (partition 1 forced through with zlib into its own OUT,
+    # a finalize over shards of two compressors (partition 1 forced through with libdeflate into its own OUT,
     # then its shards and states moved into out2) is refused too
     out3 = tmp_path / "o3"
-    _ivfc(_args(data, priors, out3, "--num-shards", "2", "--shard-index", "1"), env={"IVFC_NO_LIBDEFLATE": "1"})
+    _ivfc(_args(data, priors, out3, "--num-shards", "2", "--shard-index", "1"), env={"IVFC_NO_ZLIB_NG": "1"})
     for p in out3.glob("*.tar"):
         p.rename(out2 / p.name)
         (out3 / ".ivfc-render" / f"{p.name}.json").rename(out2 / ".ivfc-render" / f"{p.name}.json")

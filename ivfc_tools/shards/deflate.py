@@ -1,13 +1,12 @@
 """zlib-format (RFC 1950) compression for the EXR and PNG writers, from pinned Python wheels only, so that a
 render writes the same bytes on every machine that installed the same wheels (``setup.cfg`` pins them).
 
-* :func:`compress` (PNG rows): libdeflate level 1 through the ``deflate`` wheel (which bundles its own
-  libdeflate build, portable C: the same bytes on any CPU); on 256² RGB crops 2.3x faster than Python's zlib
-  level 1 and 5% smaller (bench/compress_bench.py). Python's zlib when the wheel is missing.
-* :func:`compress_maps` (EXR blocks of float maps): zlib-ng (the ``zlib-ng`` wheel) level 1 with the RLE
-  strategy (matches are runs: the maps' background and the masks): 1.6x faster than libdeflate level 1 on the
-  sample EXRs at the same size; on PNG rows it is slower and zlib-ng's level 1 50% larger, hence the split.
-  Falls back to :func:`compress` without the wheel.
+:func:`compress` (EXR blocks and PNG rows): zlib-ng (the ``zlib-ng`` wheel) level 1 with the RLE strategy
+(matches are runs at distance 1 only, no hash chains: the maps' background and masks, and the zero differences of
+'Up'-filtered RGB rows). On the sample EXRs 1.6x faster than libdeflate level 1 at the same size; on the RGB crops
+of REAL275/CAMERA25-layout frames 25-35% faster than libdeflate level 1 and 5-8% smaller (bench/compress_bench.py;
+zlib-ng's default level-1 strategy is 50% larger). Without the wheel: libdeflate level 1 through the ``deflate``
+wheel (which bundles its own libdeflate build, portable C), then Python's zlib.
 
 The output is a valid zlib stream either way (any inflater reads it), but the compressed bytes depend on the
 compressor: :func:`implementation` names both (with the wheel versions); the render records it per shard and
@@ -21,7 +20,7 @@ import zlib
 import numpy as np
 
 LEVEL = 1
-"""Compression level of every EXR chunk and PNG IDAT (fast; higher levels gain ~5% size at 2-6x the time)."""
+"""Compression level of every EXR chunk and PNG IDAT (for the fallbacks; zlib-ng's RLE strategy has one speed)."""
 
 
 def _load_deflate():
@@ -58,27 +57,24 @@ _ZNG = _load_zlib_ng()
 
 
 def implementation() -> str:
-    """Which compressors this process uses, with versions (recorded per shard: the bytes depend on them)."""
-    png = (f"libdeflate (deflate wheel {_wheel_version('deflate')})" if _LIB is not None
-           else f"zlib {zlib.ZLIB_RUNTIME_VERSION}")
-    exr = f"zlib-ng {_ZNG.ZLIBNG_VERSION} rle" if _ZNG is not None else png
-    return f"exr: {exr} level {LEVEL}; png: {png} level {LEVEL}"
-
-
-def compress_maps(data, level: int = LEVEL) -> bytes:
-    """zlib stream of an EXR block (bytes or a C-contiguous array): zlib-ng when installed, else :func:`compress`."""
-    if _ZNG is None:
-        return compress(data, level)
-    if isinstance(data, np.ndarray) and not data.flags.c_contiguous:
-        data = np.ascontiguousarray(data)
-    c = _ZNG.compressobj(level, _ZNG.DEFLATED, 15, 8, _ZNG.Z_RLE)
-    return c.compress(data) + c.flush()
+    """Which compressor this process uses, with its version (recorded per shard: the bytes depend on it)."""
+    if _ZNG is not None:
+        name = f"zlib-ng {_ZNG.ZLIBNG_VERSION} rle"
+    elif _LIB is not None:
+        name = f"libdeflate (deflate wheel {_wheel_version('deflate')})"
+    else:
+        name = f"zlib {zlib.ZLIB_RUNTIME_VERSION}"
+    return f"exr and png: {name} level {LEVEL}"
 
 
 def compress(data, level: int = LEVEL) -> bytes:
-    """zlib stream of ``data`` (bytes or a C-contiguous numpy array, compressed as its raw bytes)."""
+    """zlib stream of ``data`` (bytes or a numpy array, compressed as its raw bytes): zlib-ng RLE, else
+    libdeflate, else Python's zlib (see the module docstring)."""
     if isinstance(data, np.ndarray):
         data = memoryview(np.ascontiguousarray(data)).cast("B")
-    if _LIB is None:
-        return zlib.compress(data, level)
-    return _LIB.zlib_compress(data, level)
+    if _ZNG is not None:
+        c = _ZNG.compressobj(level, _ZNG.DEFLATED, 15, 8, _ZNG.Z_RLE)
+        return c.compress(data) + c.flush()
+    if _LIB is not None:
+        return _LIB.zlib_compress(data, level)
+    return zlib.compress(data, level)

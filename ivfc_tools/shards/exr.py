@@ -25,7 +25,7 @@ import OpenEXR
 
 from .. import conventions as cv
 from ..errors import IvfcError
-from .deflate import compress_maps
+from .deflate import compress
 
 HALF_EXACT_PREFIXES = ("mask.",)
 """Channels stored as half always (their values 0/1 are exact in half)."""
@@ -97,11 +97,11 @@ def _zip_chunks(rows: np.ndarray) -> list[bytes]:
         raw = rows[y:y + _ZIP_LINES].reshape(-1)
         n = raw.size
         if raw.any():
-            z = compress_maps(_predict(raw))
+            z = compress(_predict(raw))
         else:
             z = _ZERO_BLOCKS.get(n)
             if z is None:
-                z = _ZERO_BLOCKS[n] = compress_maps(_predict(raw))
+                z = _ZERO_BLOCKS[n] = compress(_predict(raw))
         out.append(z if len(z) < n else raw.tobytes())
     return out
 
@@ -111,7 +111,7 @@ def encode_exr(channels: dict[str, np.ndarray], meta: dict | str, half: bool = F
     -> EXR bytes.
 
     A single-part scanline OpenEXR 2 file, ZIP compression (16-line chunks), written directly (header, offset
-    table, chunks) with :func:`.deflate.compress_maps` (zlib-ng level 1, RLE): the OpenEXR binding's writer spends
+    table, chunks) with :func:`.deflate.compress` (zlib-ng level 1, RLE): the OpenEXR binding's writer spends
     ~3x longer on the same maps. Read back by the OpenEXR library and the apt ``exrheader`` (tested).
     """
     if not channels:

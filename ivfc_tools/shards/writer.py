@@ -36,9 +36,9 @@ def _png_chunk(tag: bytes, data: bytes) -> bytes:
 def encode_png_rgb(img: np.ndarray, level: int = PNG_COMPRESS_LEVEL) -> bytes:
     """(h, w, 3) uint8 -> standard 8-bit RGB PNG bytes: every row 'Up'-filtered, one zlib IDAT at ``level``.
 
-    Compressed by :mod:`.deflate` (libdeflate from the pinned ``deflate`` wheel: ~2.3x faster than zlib here).
-    5x faster than Pillow (whose adaptive per-row filter choice and zlib dominate its encode time) at about the
-    same size; any PNG decoder reads it (tested against Pillow).
+    Compressed by :func:`.deflate.compress` (zlib-ng RLE from the pinned ``zlib-ng`` wheel). Faster than Pillow
+    (whose adaptive per-row filter choice and zlib dominate its encode time) at about the same size; any PNG
+    decoder reads it (tested against Pillow).
     """
     h, w, c = img.shape
     if c != 3:
