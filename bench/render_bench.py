@@ -1,5 +1,5 @@
 """ivfc render throughput: instances/s with a per-stage breakdown (read, render, encode, write), side by side for
-each --workers value, on ivfc synth data at the render defaults (map 128, rgb 576, pad 2.5, float32, ZIP).
+each --workers value, on ivfc synth data at the render defaults (map 128, rgb up to 576, pad 2.5, float32, ZIP).
 
     .venv/bin/python bench/render_bench.py [--data DIR] [--priors DIR] [--dataset real275|camera25]
                                            [--instances 3000] [--workers 1,2]
@@ -10,17 +10,20 @@ Its split is replicated (a tree of symlinks to its scene folders, under new name
 (``Dataset.frames(workers=N)``), then ``run_render``. --priors: an ``ivfc build-prior`` output; if omitted,
 consensus meshes are built from the SPD priors in ivfc_tools/data (as build-prior makes them).
 
-First line: the reader pass's CPU per frame in one process (labels and mask; depth only for frames without
-an SPD ``_label.pkl`` unless --verify; the colour only sized).
+First line: the reader pass's CPU per frame (and per instance) in one process (labels and mask; depth only for
+frames without an SPD ``_label.pkl`` unless --verify; the colour only sized).
 Columns: ``reading s`` the reader pass (with N loader processes);
 ``render inst/s`` run_render's end-to-end wall rate (planning, priors, worker start-up, the last shard's
 fsync), ``start s`` its seconds until the first frame came back, ``steady`` its rate from then on, which a
 split of any size approaches; ``all inst/s`` reading + rendering, what ``ivfc render`` gives.
 ``CPU ms/inst``: per instance, the render workers' read (PNG decode), mesh (loading meshes into a worker's
-cache, once per mesh and worker), render (maps + RGB crop) and encode (EXR + PNG + JSON), summed over workers
-(process_time, GL driver threads included), then ``main``: all CPU of the main process during run_render
-(receiving, tar, sha256, writing; with one worker it also renders), and ``total``: workers + main. On 2 cores
-the steady rate is bounded by 2 / (total CPU per instance).
+cache, once per mesh and worker), render (maps + RGB crop), encode (EXR + PNG + JSON) and ipc (a worker's CPU
+between frames: sending results, receiving the next frame), summed over workers (process_time, GL driver
+threads included); ``main``: the main process's CPU per instance after the first frame came back (receiving,
+tar, sha256, writing; with one worker it also renders), its start-up CPU (planning, loading and checking the
+priors, starting workers) in ``main start s``; ``total``: workers + main. ``2-core/s`` = 2 / (total + the
+reader pass's CPU per instance): the rate 2 idle cores would give at this CPU cost (the bound on a quiet
+2-core machine; wall rates on a shared machine are lower).
 """
 from __future__ import annotations
 
@@ -115,12 +118,16 @@ def main() -> None:
     names = ds.list_frames()
     c0 = time.process_time()
     n_read = sum(1 for _ in ds.frames())
-    print(f"reader pass in one process: {1e3 * (time.process_time() - c0) / len(names):.2f} ms CPU per frame "
+    read_ms = 1e3 * (time.process_time() - c0) / len(names)
+    read_per_inst = read_ms * len(names) / max(n, 1)
+    print(f"reader pass in one process: {read_ms:.2f} ms CPU per frame, {read_per_inst:.2f} per instance "
           f"({len(names)} frames, {n_read} usable, depth decoded: {'all' if args.verify else 'unlabelled only'})")
     if args.read_only:
         return
+    stages = ("read", "mesh", "render", "encode", "ipc")
     print(f"{'workers':>7} {'reading s':>9} {'render inst/s':>13} {'start s':>7} {'steady':>7} {'all inst/s':>10} | "
-          f"CPU ms/inst: {'read':>5} {'mesh':>5} {'render':>6} {'encode':>6} {'main':>5} {'total':>6}")
+          f"CPU ms/inst: {' '.join(f'{s:>6}' for s in stages)} {'main':>6} {'total':>6} | {'main start s':>12} "
+          f"{'2-core/s':>8}")
     for w in [int(x) for x in args.workers.split(",")]:
         cfg = RenderConfig(dataset=args.dataset, split=args.split, root=str(root), priors=priors,
                            out=tmp / f"out_w{w}", backend=args.backend, workers=w,
@@ -133,13 +140,16 @@ def main() -> None:
         res = run_render(frames, cfg, clock=clock)
         wall = time.perf_counter() - t0
         k = max(res.samples, 1)
-        main_cpu = 1e3 * (time.process_time() - c0) / k
+        c_end = time.process_time()
+        main_start = clock.c_first - c0
+        main_cpu = 1e3 * (c_end - clock.c_first) / max(k - clock.n_first, 1)
         tc = {s: 1e3 * v / k for s, v in clock.cpu.items()}
         # one worker renders in the main process; more are separate processes (forked by a fork server)
-        total = main_cpu if w == 1 else main_cpu + sum(tc[s] for s in ("read", "mesh", "render", "encode"))
+        total = main_cpu if w == 1 else main_cpu + sum(tc[s] for s in stages)
         print(f"{w:>7} {t0 - t_read:>9.2f} {res.samples / wall:>13.1f} {clock.startup:>7.2f} {clock.steady:>7.1f} "
-              f"{res.samples / (time.perf_counter() - t_read):>10.1f} | {'':12s}{tc['read']:>5.2f} {tc['mesh']:>5.2f} "
-              f"{tc['render']:>6.2f} {tc['encode']:>6.2f} {main_cpu:>5.2f} {total:>6.2f}")
+              f"{res.samples / (time.perf_counter() - t_read):>10.1f} | {'':12s}"
+              f"{' '.join(f'{tc[s]:>6.2f}' for s in stages)} {main_cpu:>6.2f} {total:>6.2f} | {main_start:>12.2f} "
+              f"{2e3 / (total + read_per_inst):>8.1f}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     print(f"outputs in {tmp}")
 

@@ -132,7 +132,7 @@ def test_workers_give_identical_shards(data, tmp_path, backend, workers):
     b = run_render(frames, _cfg(root, tmp_path / "wn", backend=backend, workers=workers, shard_size=6), clock=clock)
     assert a.samples == b.samples > 0
     assert _tree(tmp_path / "w1") == _tree(tmp_path / "wn")
-    assert all(clock.wall[s] > 0 and clock.cpu[s] > 0 for s in ("read", "mesh", "render", "encode"))
+    assert all(clock.wall[s] > 0 and clock.cpu[s] > 0 for s in ("read", "mesh", "render", "encode", "ipc"))
     assert clock.wall["write"] > 0 and clock.n_items == sum(len(f.instances) for f in frames)
     assert 0 < clock.startup < b.seconds + clock.startup and clock.steady > 0
 

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import time
 
-STAGES = ("read", "mesh", "render", "encode", "write")
+STAGES = ("read", "mesh", "render", "encode", "ipc", "write")
 """read: decoding a frame's images; mesh: loading meshes into a worker's cache (once per mesh and worker);
-render: maps + RGB crop; encode: EXR + PNG + JSON; write: the main process adding samples to the shard."""
+render: maps + RGB crop; encode: EXR + PNG + JSON; ipc: a worker process's time between its tasks (sending the
+previous frame's results, receiving this frame); write: the main process adding samples to the shard."""
 
 
 class NoClock:
@@ -38,8 +39,8 @@ NO_CLOCK = NoClock()
 
 
 class StageClock(NoClock):
-    """Per-stage wall (perf_counter) and CPU (process_time, GL driver threads included) seconds, and when the
-    first and last frames' results arrived."""
+    """Per-stage wall (perf_counter) and CPU (process_time, GL driver threads included) seconds, and when (wall
+    and this process's CPU) the first and last frames' results arrived."""
 
     enabled = True
 
@@ -49,6 +50,7 @@ class StageClock(NoClock):
         self._stage = None
         self.t_begin = time.perf_counter()
         self.t_first = self.t_last = None
+        self.c_first = None
         self.n_first = self.n_items = 0
 
     def begin(self) -> None:
@@ -76,7 +78,7 @@ class StageClock(NoClock):
         """The results of one frame (``n_items`` items) arrived in the main process."""
         self.t_last = time.perf_counter()
         if self.t_first is None:
-            self.t_first, self.n_first = self.t_last, n_items
+            self.t_first, self.n_first, self.c_first = self.t_last, n_items, time.process_time()
         self.n_items += n_items
 
     @property

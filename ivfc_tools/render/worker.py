@@ -4,6 +4,7 @@ that run it (one thread each, forked from a fork server or spawned fresh, in a p
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -135,6 +136,7 @@ module (and with it maps, meshio, prior.store, datasets.io, shards) and what the
 
 _WORKER: Worker | None = None
 _TIMED = False
+_LAST_TASK_END: tuple[float, float] | None = None  # (wall, CPU) when this process's previous timed task ended
 
 
 def _init_worker(backend: str, params: MapParams, priors: str, consensus: dict, timed: bool) -> None:
@@ -152,12 +154,19 @@ def current_worker() -> Worker:
 
 
 def _run_task(task) -> tuple[list[tuple], dict | None]:
-    """One frame's results and, in a timed run, its stage totals (StageClock.totals)."""
+    """One frame's results and, in a timed run, its stage totals (StageClock.totals; ``ipc``: this process's
+    time since its previous task ended, i.e. sending that task's results and receiving this one)."""
+    global _LAST_TASK_END
     frame, items = task
     if not _TIMED:
         return _WORKER.process(frame, items), None
     clock = StageClock()
-    return _WORKER.process(frame, items, clock), clock.totals()
+    if _LAST_TASK_END is not None:
+        clock.wall["ipc"] += time.perf_counter() - _LAST_TASK_END[0]
+        clock.cpu["ipc"] += time.process_time() - _LAST_TASK_END[1]
+    res = _WORKER.process(frame, items, clock), clock.totals()
+    _LAST_TASK_END = time.perf_counter(), time.process_time()
+    return res
 
 
 class _WorkerEnv:
