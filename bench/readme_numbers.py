@@ -8,7 +8,7 @@
              quotes; made with ``--scale tiny`` into a temp dir if omitted); --priors: an ``ivfc build-prior``
              output (built from the SPD priors shipped in ivfc_tools/data if omitted).
 Sizes and times: the first --frames frames of REAL275 test and CAMERA25 val rendered by ``render_split`` at the
-render defaults (map 128, RGB 256, pad 2, float32) and with ``half=True``: bytes per sample (shard bytes /
+render defaults (map 128, RGB up to 576, pad 2.5, float32) and with ``half=True``: bytes per sample (shard bytes /
 samples) and wall seconds per instance, reading included, with --workers processes; then those per-sample numbers
 times the instance counts of the released splits (frames from the NOCS paper, Sec. 5, times the instances per
 frame given in INSTANCES_PER_FRAME).

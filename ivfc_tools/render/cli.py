@@ -102,7 +102,8 @@ _dataset_opts_optional = [
 @click.option("--map-size", type=click.IntRange(8, 4096), default=128, show_default=True,
               help="Side of the square NOCS / IVFC / Ball maps, px.")
 @click.option("--rgb-size", type=click.IntRange(8, 8192), default=576, show_default=True,
-              help="Side of the stored RGB crop, px; 576 at --pad 2.5 is never upsampled to a 256 px DZI input.")
+              help="Largest side of the stored RGB crop, px: a smaller crop keeps the frame's own pixels, a larger "
+                   "one is resampled down to it (576 at --pad 2.5: never upsampled to a 256 px DZI input).")
 @click.option("--pad", type=click.FloatRange(min=0.1), default=2.5, show_default=True,
               help="Crop side = pad x max(box w, h) around the box centre; >= 2.375 holds every DZI crop "
                    "(scale 1.25, shift 0.25).")
