@@ -9,7 +9,7 @@ zlib-ng's default level-1 strategy is 50% larger). Without the wheel: libdeflate
 wheel (which bundles its own libdeflate build, portable C), then Python's zlib.
 
 The output is a valid zlib stream either way (any inflater reads it), but the compressed bytes depend on the
-compressor: :func:`implementation` names both (with the wheel versions); the render records it per shard and
+compressor: :func:`implementation` names it (with its version); the render records it per shard and
 refuses to mix shards of different compressors in one output.
 """
 from __future__ import annotations

@@ -6,7 +6,8 @@ train time) + resize -> colour augmentation -> targets -> collate``.
 
 Crops. A shard sample stores a square crop around the bbox centre of side pad x max(bbox w, h) (``crop.box_xyxy``;
 ``ivfc render --pad``, 2.5 by default, holds every DZI crop below) with the maps at ``crop.map_size`` through
-``crop.K_map`` and the RGB at ``crop.rgb_size`` through ``crop.K_rgb``.
+``crop.K_map`` and the RGB at ``crop.rgb_size`` through ``crop.K_rgb`` (over its own square ``crop.rgb_box_xyxy``: the
+frame's own pixels where they fit ``--rgb-size``, so the input crop below samples the frame itself).
 From it we cut the network's square input crop (centre c, side L in source pixels):
 
 * train: GIVEPose/GDR-Net dynamic zoom-in (DZI, uniform): L = 1.5 max(w, h) (1 + U(-0.25, 0.25)),
