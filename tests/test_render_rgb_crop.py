@@ -174,3 +174,27 @@ def test_old_shards_without_the_rgb_box_read_as_the_map_box():
     assert c.rgb_box == (1.0, 2.0, 11.0, 12.0) and c.to_dict()["rgb_box_xyxy"] == [1.0, 2.0, 11.0, 12.0]
     with pytest.raises(ValueError, match="rgb_box_xyxy"):
         CropMeta.from_dict({**meta, "rgb_box_xyxy": [1.0, 2.0]})
+
+
+def test_preview_shows_the_rgb_over_the_maps_box():
+    """The contact sheet's RGB panel of a crop stored at the frame's pixels covers the maps' box (crop.box_xyxy):
+    it equals Pillow's crop of the frame itself over that box (a steep gradient: 1.25 grey levels per px)."""
+    from types import SimpleNamespace
+
+    from PIL import Image
+
+    from ivfc_tools.render.preview import rgb_panel
+
+    yy, xx = np.mgrid[0:200, 0:200]
+    frame = np.repeat(np.clip(1.25 * xx + 0.6 * yy, 0, 255).round().astype(np.uint8)[..., None], 3, axis=2)
+    for bbox in ((60.3, 70.6, 90.1, 101.2), (100.7, 90.1, 141.9, 109.4)):  # boxes inside the frame
+        box = crop_box(bbox, 2.5)
+        stored, grid = crop_rgb(frame, box, 576)
+        assert grid != box
+        meta = SimpleNamespace(crop=CropMeta(box.xyxy, 8, stored.shape[0], np.eye(3), np.eye(3), grid.xyxy))
+        got = np.asarray(rgb_panel(stored, meta, side=64)).astype(int)
+        a = box.side / 64
+        ref = np.asarray(Image.fromarray(frame).transform((64, 64), Image.AFFINE, (a, 0, box.x0, 0, a, box.y0),
+                                                          resample=Image.BILINEAR)).astype(int)
+        d = np.abs(got - ref)
+        assert d.max() <= 1 and d.mean() < 0.05, (d.max(), d.mean())
