@@ -57,8 +57,8 @@ def test_build_prior_checks_its_extras_before_writing(monkeypatch, tmp_path):
     _absent(monkeypatch, "pymeshlab", "torch")
     with pytest.raises(MissingExtra, match=r"--recon pymeshlab needs pymeshlab.*'ivfc\[meshlab\]'"):
         build_priors(tmp_path / "a", method="import-spd", spd_file=SPD_MEAN_POINTS, recon="pymeshlab")
-    with pytest.raises(MissingExtra, match=r"--method chamfer-mean needs torch.*'ivfc\[train\]'"):
-        build_priors(tmp_path / "b", method="chamfer-mean", meshes=tmp_path)
+    with pytest.raises(MissingExtra, match=r"--method spd-ae needs torch.*'ivfc\[train\]'"):
+        build_priors(tmp_path / "b", method="spd-ae", meshes=tmp_path)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 

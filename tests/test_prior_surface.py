@@ -9,6 +9,8 @@ import trimesh
 from ivfc_tools.prior import consensus, surface, topology
 from ivfc_tools.prior.consensus import is_manifold
 
+from helpers import prior_meshes
+
 
 def _mesh(b):
     corner, faces = surface.boundary_mesh(np.pad(b, 1))
@@ -39,28 +41,10 @@ def test_well_composed_repair_joins_edge_and_vertex_contacts():
         assert is_manifold(m) and topology.genus(m)["genus"] == 0 and topology.genus(m)["components"] == 1
 
 
-def _y_up(m):
-    return m.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0]))
-
-
-def _keep(m, sel):
-    """The faces of m where sel(face centres (f, 3)) is true."""
-    return trimesh.Trimesh(m.vertices, m.faces[sel(m.triangles_center)], process=False)
-
-
 def test_mug_with_a_small_handle_keeps_it():
     """A mug (open cup: outer wall, inner wall, bottom, rim) whose handle is ~3 % of the area, seen only through
     1024 surface samples: the consensus mesh has genus 1 and stays within the tolerance of the samples."""
-    outer = trimesh.creation.cylinder(radius=0.25, height=0.55, sections=96)
-    inner = trimesh.creation.cylinder(radius=0.22, height=0.52, sections=96).apply_translation([0, 0, 0.03])
-    below = lambda c: c[:, 2] < 0.27  # noqa: E731  (top caps off: an open cup)
-    cup = [_keep(outer, below), _keep(inner, below),
-           trimesh.creation.annulus(0.22, 0.25, 0.005, sections=96).apply_translation([0, 0, 0.2725])]
-    handle = trimesh.creation.torus(0.12, 0.018, major_sections=64, minor_sections=16)
-    handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
-    handle.apply_translation([0.34, 0, 0])
-    handle = _keep(handle, lambda c: c[:, 0] > 0.25)  # the part outside the wall
-    mug = _y_up(trimesh.util.concatenate(cup + [handle]))
+    mug, handle = prior_meshes.mug()
     share = handle.area / mug.area
     assert 0.01 < share < 0.05
     pts = trimesh.sample.sample_surface_even(mug, 1024, seed=1)[0]
@@ -75,7 +59,7 @@ def test_mug_with_a_small_handle_keeps_it():
 def test_can_with_thin_lids_is_closed():
     """A closed cylinder's samples (lids are zero-thickness discs): every vertical ray through a lid hits the mesh
     exactly twice (top and bottom), i.e. no hole in either lid."""
-    can = _y_up(trimesh.creation.cylinder(radius=0.3, height=0.6, sections=96))
+    can = prior_meshes.y_up(trimesh.creation.cylinder(radius=0.3, height=0.6, sections=96))
     pts = trimesh.sample.sample_surface_even(can, 1024, seed=2)[0]
     mesh, info = consensus.build_consensus(pts, category="can")
     assert mesh.is_watertight and is_manifold(mesh) and topology.genus(mesh)["genus"] == 0

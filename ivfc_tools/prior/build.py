@@ -6,7 +6,7 @@ Layout written under ``out``::
     <category>/consensus.ply      consensus mesh, NOCS frame, vertex colours = round(255 * (xyz + 0.5))
     <category>/consensus.obj      the same mesh (positions only)
     <category>/report.json        instances used/skipped, mesh checks, Chamfer numbers
-    <category>/preview.png        three views of the mesh with the prior points
+    <category>/preview.png        shaded views and NOCS-plane sections of the mesh, the prior points (prior.preview)
     spd_ae.pt                     (method spd-ae) autoencoder state_dict + category embeddings
     manifest.json                 method, parameters, input hashes, package versions, output hashes
 
@@ -29,12 +29,12 @@ from ..errors import IvfcError
 from ..extras import available, ensure
 from ..fsutil import atomic_path, file_sha256, package_versions, write_text
 from ..meshio import farthest_point_sampling, write_obj
-from . import chamfer, consensus, loading, publish, report, sanity, topology
+from . import chamfer, consensus, loading, preview, publish, report, sanity, topology
 
 METHODS = ("spd-ae", "import-spd", "chamfer-mean")
 MUG_FRAMES = ("nocs", "spd")
 SPD_ORDER = CATEGORIES  # mean_points_emb.npy rows follow the NOCS class-id order
-DEFAULT_EPOCHS = {"spd-ae": 100, "chamfer-mean": 300}
+DEFAULT_EPOCHS = {"chamfer-mean": 300}  # spd-ae: from the number of shapes (spd_ae.schedule)
 
 
 class BuildError(IvfcError, ValueError):
@@ -161,7 +161,7 @@ def write_category(out: Path, category: str, prior: np.ndarray, clouds, info: di
     rep["failures"] = topology.check(category, rep["topology"], rep["fidelity"])
     (tmp / "report.json").write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
     if available("matplotlib"):  # preview.png is the one output that needs matplotlib (pip install 'ivfc[plots]')
-        report.save_preview(tmp / "preview.png", mesh, prior, title=f"{category}: {info.get('method', '')}")
+        preview.save_preview(tmp / "preview.png", mesh, prior, title=f"{category}: {info.get('method', '')}")
     _swap_in(tmp, out / category)
     return rep
 
@@ -194,8 +194,8 @@ def build_priors(out, *args, **kwargs) -> dict:
 def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
                 spd_file=None, n_points: int = 1024, grid: float = 0.004, recon: str = "open3d",
                  epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
-                 ae_n_in: int = 2048, ae_lr: float = 1e-4, ae_batch: int = 32, ae_emb: int = 512,
-                 ae_width: float = 1.0, allow_topology: bool = False, category_map=None,
+                 ae_n_in: int = 2048, ae_lr: float | None = None, ae_batch: int | None = None, ae_emb: int = 512,
+                 ae_width: float | None = None, allow_topology: bool = False, category_map=None,
                  strict: bool = False, dataset_root=None, cache_dir=None) -> dict:
     """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written).
 
@@ -218,11 +218,11 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
         raise BuildError("--spd-file is required for --method import-spd")
     if method != "import-spd" and mug_frame == "spd":
         raise BuildError("--mug-frame spd applies to --method import-spd only (other priors are built in NOCS)")
-    if method != "import-spd":
-        ensure("torch", f"--method {method}")
+    if method == "spd-ae":  # chamfer-mean and import-spd are numpy-only
+        ensure("torch", "--method spd-ae")
     if recon == "pymeshlab":
         ensure("pymeshlab", "--recon pymeshlab")
-    epochs = DEFAULT_EPOCHS.get(method, 0) if epochs is None else int(epochs)
+    epochs = DEFAULT_EPOCHS.get(method) if epochs is None else int(epochs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -283,6 +283,9 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
         cats = [c for c in categories if len(clouds[c].used)]
         dense = np.concatenate([clouds[c].dense for c in cats])
         targets = np.concatenate([clouds[c].points for c in cats])
+        sched = spd_ae.schedule(len(dense), epochs=epochs, lr=ae_lr, batch=ae_batch)
+        epochs, ae_lr, ae_batch = sched["epochs"], sched["lr"], sched["batch"]
+        ae_width = spd_ae.DEFAULT_WIDTH if ae_width is None else ae_width
         bar = tqdm(total=epochs, desc="spd-ae epochs", disable=not progress, unit="epoch")
 
         def tick(ep, loss):
@@ -297,16 +300,20 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
         with atomic_path(out / "spd_ae.pt") as tmp:
             torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
                         "categories": cats, "losses": losses}, tmp)
-        extra["final_loss"] = losses[-1] if losses else None
+        extra["training"] = {"final_loss": losses[-1], "epochs": epochs, "steps": sched["steps"], "lr": ae_lr,
+                             "lr_schedule": "cosine to lr/100", "batch": ae_batch, "width": ae_width,
+                             "shapes": len(dense)}
 
     check_in_nocs(priors)
     check_distinct(priors)
     reports = {}
+    inst = {c: cc.points for c, cc in clouds.items() if len(cc.used)}
     for c in tqdm(list(priors), desc="consensus", disable=not progress, unit="category"):
         cc = clouds.get(c)
         info = {"method": method, "mug_frame": mug_frame if c == "mug" else None,
                 "instances_used": cc.used if cc else [], "instances_skipped": cc.skipped if cc else [],
-                "instances_warnings": cc.warnings if cc else []}
+                "instances_warnings": cc.warnings if cc else [],
+                "prior_chamfer": report.instance_chamfer(priors[c], inst, c), "training": extra.get("training")}
         rep = write_category(out, c, priors[c], cc.points if cc else None, info, grid, recon, seed)
         reports[c] = rep
     missing = [c for c in categories if c not in priors]
@@ -336,6 +343,8 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
                            "prior_within_tol": reports[c]["fidelity"]["prior_within_tol"],
                            "mesh_area_within_tol": reports[c]["fidelity"]["mesh_area_within_tol"],
                            "failures": reports[c]["failures"],
+                           "prior_chamfer_mean": (reports[c]["prior_chamfer"] or {}).get("mean"),
+                           "prior_chamfer_max": (reports[c]["prior_chamfer"] or {}).get("max"),
                            "files": {f: file_sha256(out / c / f) for f in
                                      ("prior_points.npy", "consensus.ply", "consensus.obj", "report.json",
                                       "preview.png") if (out / c / f).is_file()}} for c in reports},

@@ -32,10 +32,9 @@ def chamfer_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     import torch
 
     with torch.no_grad():  # nearest neighbours only; the loss (and its gradient) is recomputed exactly below
-        d2 = (pred.pow(2).sum(-1, keepdim=True) + target.pow(2).sum(-1).unsqueeze(1)
-              - 2 * torch.bmm(pred, target.transpose(1, 2)))
-        i_pt = d2.argmin(2)  # (B, n) nearest target of each predicted point
-        i_tp = d2.argmin(1)  # (B, m) nearest predicted point of each target point
+        # two row-wise minima (a column-wise one over a (B, n, m) matrix is several times slower on CPU)
+        i_pt = torch.cdist(pred, target).min(2).indices  # (B, n) nearest target of each predicted point
+        i_tp = torch.cdist(target, pred).min(2).indices  # (B, m) nearest predicted point of each target point
     nn_t = torch.gather(target, 1, i_pt.unsqueeze(-1).expand(-1, -1, 3))
     nn_p = torch.gather(pred, 1, i_tp.unsqueeze(-1).expand(-1, -1, 3))
     return (pred - nn_t).pow(2).sum(-1).mean(1).mean() + (target - nn_p).pow(2).sum(-1).mean(1).mean()

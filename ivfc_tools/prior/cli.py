@@ -31,11 +31,12 @@ from ..extras import available, install_hint
               help="Mesh decimation of the voxel surface: open3d quadric edge collapse or pymeshlab's "
                    "topology-preserving one (both deterministic).")
 @click.option("--epochs", type=click.IntRange(1, None), default=None,
-              help="spd-ae training epochs (default 100) / chamfer-mean optimization steps (default 300).")
-@click.option("--ae-lr", type=click.FloatRange(0, None, min_open=True), default=1e-4, show_default=True,
-              help="spd-ae Adam learning rate (SPD: 1e-4 on ShapeNet; ~1e-3 for a few dozen shapes).")
-@click.option("--ae-width", type=click.FloatRange(0.05, 4.0), default=1.0, show_default=True,
-              help="spd-ae hidden-layer width factor (1.0 = SPD's layer sizes; smaller trains faster on CPU).")
+              help="spd-ae training epochs (default: about 2000 optimiser steps of min(32, shapes) shapes, "
+                   "whatever the number of shapes) / chamfer-mean optimization steps (default 300).")
+@click.option("--ae-lr", type=click.FloatRange(0, None, min_open=True), default=None,
+              help="spd-ae initial Adam learning rate, cosine-decayed to 1/100 of it (default 1e-3; SPD: 1e-4).")
+@click.option("--ae-width", type=click.FloatRange(0.05, 4.0), default=None,
+              help="spd-ae hidden-layer width factor (default 0.25; 1.0 = SPD's layer sizes, ~10x slower on CPU).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of sampling and training.")
 @click.option("--mug-frame", type=click.Choice(["nocs", "spd"]), default="nocs", show_default=True,
               help="Frame of an imported SPD mug prior. SPD's mug prior lives in SPD's re-centred mug frame "
@@ -94,15 +95,29 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, grid, re
         note(f"preview.png not written (needs matplotlib): {install_hint('matplotlib')}", quiet)
     if manifest["categories_without_prior"]:
         note(f"no usable meshes: {', '.join(manifest['categories_without_prior'])}", quiet)
-    keys = ("instances_used", "instances_skipped", "watertight", "manifold", "genus", "failures")
+    keys = ("instances_used", "instances_skipped", "watertight", "manifold", "genus", "failures",
+            "prior_chamfer_mean", "prior_chamfer_max")
     cats = {c: {k: r.get(k) for k in keys} for c, r in manifest["categories"].items()}
     if failure is not None:
         raise click.ClickException(" ".join(str(failure).split()))
+    tr = manifest.get("training")
     emit_summary({"out": str(out), "method": method, "categories": cats,
-                  "categories_without_prior": manifest["categories_without_prior"]},
-                 "\n".join(f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
-                           f"watertight={r['watertight']} manifold={r['manifold']}" for c, r in cats.items()),
+                  "categories_without_prior": manifest["categories_without_prior"],
+                  **({"training": tr} if tr else {})},
+                 "\n".join([f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
+                            f"watertight={r['watertight']} manifold={r['manifold']}, " + _chamfer_text(r)
+                            for c, r in cats.items()]
+                           + ([f"spd-ae: final loss {tr['final_loss']:.5f} after {tr['epochs']} epochs "
+                               f"({tr['steps']} steps, batch {tr['batch']}, lr {tr['lr']:g} cosine, width "
+                               f"{tr['width']:g}, {tr['shapes']} shapes)"] if tr else [])),
                  as_json)
+
+
+def _chamfer_text(r: dict) -> str:
+    """'prior->instances Chamfer mean M max X' (NOCS units), or that there are no instance clouds."""
+    if r["prior_chamfer_mean"] is None:
+        return "prior->instances Chamfer n/a (no instance meshes)"
+    return f"prior->instances Chamfer mean {r['prior_chamfer_mean']:.4f} max {r['prior_chamfer_max']:.4f}"
 
 
 def check_table(manifest: dict) -> str:

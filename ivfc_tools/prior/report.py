@@ -1,4 +1,4 @@
-"""Per-category report numbers and ``preview.png`` (mesh from three views with the prior points)."""
+"""Per-category report numbers: mesh checks against the prior points, Chamfer of the prior to the instances."""
 from __future__ import annotations
 
 import numpy as np
@@ -33,32 +33,14 @@ def mesh_report(mesh: trimesh.Trimesh, prior: np.ndarray, clouds=None, seed: int
     return rep
 
 
-def save_preview(path, mesh: trimesh.Trimesh, prior: np.ndarray, title: str = "", max_faces: int = 6000) -> None:
-    """PNG: three views (front, side, top) of the mesh coloured by NOCS + 0.5, prior points overlaid.
-
-    At most ``max_faces`` faces are drawn (a quadric-decimated copy), which keeps matplotlib fast."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
-    from .consensus import decimate
-
-    small = decimate(mesh, max_faces)
-    tri = small.vertices[small.faces]
-    col = np.clip(tri.mean(1) + 0.5, 0, 1)
-    fig = plt.figure(figsize=(9, 3.2), dpi=80)
-    for i, (elev, azim, name) in enumerate([(15, -60, "3/4"), (0, -90, "front (+z)"), (90, -90, "top (+y)")]):
-        ax = fig.add_subplot(1, 3, i + 1, projection="3d")
-        # NOCS y is up: plot (x, z, y) so matplotlib's vertical axis is y
-        ax.add_collection3d(Poly3DCollection(tri[:, :, [0, 2, 1]], facecolors=col, edgecolors="none", alpha=0.6))
-        ax.scatter(prior[:, 0], prior[:, 2], prior[:, 1], s=0.6, c="k")
-        ax.set_xlim(-0.5, 0.5), ax.set_ylim(-0.5, 0.5), ax.set_zlim(-0.5, 0.5)
-        ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=elev, azim=azim)
-        ax.set_title(name, fontsize=8)
-        ax.set_axis_off()
-    fig.suptitle(title, fontsize=9)
-    fig.savefig(path, format="png", metadata={"Software": None})
-    plt.close(fig)
+def instance_chamfer(prior: np.ndarray, clouds: dict, category: str) -> dict | None:
+    """Chamfer (:func:`chamfer_distance`, NOCS units) of a category's prior (n, 3) to each of its instance clouds
+    (``clouds``: {category: (m, k, 3)}): mean and max over the instances, and the mean to every other
+    category's instances (a prior should be nearer its own). None when the category has no instance clouds."""
+    own = clouds.get(category)
+    if own is None or not len(own):
+        return None
+    d = [chamfer_distance(prior, c) for c in own]
+    return {"mean": float(np.mean(d)), "max": float(np.max(d)), "instances": len(d),
+            "other_categories": {o: mean_chamfer(prior, cl) for o, cl in sorted(clouds.items())
+                                 if o != category and len(cl)}}

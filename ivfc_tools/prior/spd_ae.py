@@ -4,8 +4,14 @@ Encoder: shared MLP 3->64->128, concat with its global max -> 256->1024, max-poo
 Decoder: fc 512->512->1024->3*n_points. Loss: Chamfer (squared). Augmentation as SPD: input = 2048 random
 of the 4096 surface samples, Gaussian jitter sigma 0.01 clipped at 0.02, random shift in [-0.02, 0.02]^3
 (applied to input and target). Points are NOCS frame.
+
+Training defaults depend on the number of shapes m (:func:`schedule`): a fixed budget of optimiser steps
+rather than SPD's fixed epochs (SPD trains ~1000 epochs-worth of steps on ~1000s of ShapeNet shapes; 50 epochs
+of one 32-shape batch are 50 steps, far too few for a small set), Adam at lr 1e-3 with a cosine decay.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import torch
@@ -53,11 +59,33 @@ def _augment(dense: torch.Tensor, targets: torch.Tensor, gen: torch.Generator, n
     return x + jitter + shift, targets + shift
 
 
-def train_ae(dense: np.ndarray, targets: np.ndarray, epochs: int = 50, batch: int = 32, lr: float = 1e-4,
-             seed: int = 0, device=None, progress=None, n_in: int = 2048, emb_dim: int = 512,
-             width: float = 1.0) -> tuple[PointAE, list[float]]:
-    """Train on all shapes. dense (m, 4096, 3), targets (m, n_points, 3) NOCS. Returns (model (eval), epoch losses).
+DEFAULT_STEPS = 2000
+"""Optimiser steps of the default schedule, whatever the number of shapes."""
+DEFAULT_LR = 1e-3
+DEFAULT_BATCH = 32
+DEFAULT_WIDTH = 0.25
+"""Hidden-layer width factor by default (SPD: 1.0, ~10x the CPU time per step; a mean-shape prior of a few
+categories does not need it)."""
 
+
+def schedule(m: int, epochs: int | None = None, lr: float | None = None, batch: int | None = None,
+             steps: int = DEFAULT_STEPS) -> dict:
+    """Training schedule for m shapes: ``batch`` min(32, m), ``epochs`` ceil(steps / batches per epoch) so that
+    about ``steps`` optimiser steps are taken whatever m is, ``lr`` 1e-3; explicit values override.
+    Returns {"epochs", "batch", "lr", "steps" (the steps actually taken)}."""
+    batch = int(batch or min(DEFAULT_BATCH, m))
+    per_epoch = math.ceil(m / batch)
+    epochs = int(epochs or max(1, math.ceil(steps / per_epoch)))
+    return {"epochs": epochs, "batch": batch, "lr": float(lr or DEFAULT_LR), "steps": epochs * per_epoch}
+
+
+def train_ae(dense: np.ndarray, targets: np.ndarray, epochs: int = 50, batch: int = 32, lr: float = 1e-3,
+             seed: int = 0, device=None, progress=None, n_in: int = 2048, emb_dim: int = 512,
+             width: float = 1.0, lr_min_ratio: float = 0.01) -> tuple[PointAE, list[float]]:
+    """Train on all shapes. dense (m, 4096, 3), targets (m, n_points, 3) NOCS. Returns (model (eval), epoch losses:
+    the mean over each epoch's shapes of the squared Chamfer loss on the augmented inputs).
+
+    Adam; the learning rate decays from ``lr`` to ``lr * lr_min_ratio`` on a cosine over all steps.
     ``n_in``: input points per shape (SPD: 2048); ``emb_dim``/``width``: AE size (SPD: 512 / 1.0).
     ``progress``: optional callable(epoch, loss) (e.g. a tqdm update). Deterministic on CPU for a given seed.
     """
@@ -69,12 +97,16 @@ def train_ae(dense: np.ndarray, targets: np.ndarray, epochs: int = 50, batch: in
     D = torch.as_tensor(np.asarray(dense), dtype=torch.float32)
     T = torch.as_tensor(np.asarray(targets), dtype=torch.float32)
     m = len(D)
+    total = epochs * math.ceil(m / batch)
     losses = []
+    step = 0
     for ep in range(epochs):
         model.train()
         perm = torch.randperm(m, generator=gen)
-        total = 0.0
+        acc = 0.0
         for s in range(0, m, batch):
+            for g in opt.param_groups:
+                g["lr"] = lr * (lr_min_ratio + (1 - lr_min_ratio) * 0.5 * (1 + math.cos(math.pi * step / total)))
             b = perm[s:s + batch]
             x, y = _augment(D[b], T[b], gen, n_in)
             _, rec = model(x.to(device))
@@ -82,8 +114,9 @@ def train_ae(dense: np.ndarray, targets: np.ndarray, epochs: int = 50, batch: in
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss.detach()) * len(b)
-        losses.append(total / m)
+            step += 1
+            acc += float(loss.detach()) * len(b)
+        losses.append(acc / m)
         if progress is not None:
             progress(ep, losses[-1])
     model.eval()
