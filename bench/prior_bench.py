@@ -34,8 +34,8 @@ sys.path.insert(0, str(REPO))
 
 from ivfc_tools.prior import spd_ae  # noqa: E402
 from ivfc_tools.prior.chamfer import chamfer_mean_prior, mean_chamfer  # noqa: E402
-from ivfc_tools.prior.report import instance_chamfer  # noqa: E402
 from ivfc_tools.prior.loading import discover, load_category  # noqa: E402
+from ivfc_tools.prior.report import instance_chamfer  # noqa: E402
 from ivfc_tools.synth.shapes import make_shape  # noqa: E402
 
 

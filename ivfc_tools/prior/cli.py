@@ -100,17 +100,22 @@ def build_prior(meshes, layout, categories, method, spd_file, n_points, grid, re
     cats = {c: {k: r.get(k) for k in keys} for c, r in manifest["categories"].items()}
     if failure is not None:
         raise click.ClickException(" ".join(str(failure).split()))
-    tr = manifest.get("training")
     emit_summary({"out": str(out), "method": method, "categories": cats,
                   "categories_without_prior": manifest["categories_without_prior"],
-                  **({"training": tr} if tr else {})},
-                 "\n".join([f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, "
-                            f"watertight={r['watertight']} manifold={r['manifold']}, " + _chamfer_text(r)
-                            for c, r in cats.items()]
-                           + ([f"spd-ae: final loss {tr['final_loss']:.5f} after {tr['epochs']} epochs "
-                               f"({tr['steps']} steps, batch {tr['batch']}, lr {tr['lr']:g} cosine, width "
-                               f"{tr['width']:g}, {tr['shapes']} shapes)"] if tr else [])),
-                 as_json)
+                  **({"training": manifest["training"]} if manifest.get("training") else {})},
+                 summary_text(manifest), as_json)
+
+
+def summary_text(manifest: dict) -> str:
+    """Console summary: a line per category (instances, watertight/manifold, the prior's Chamfer to its
+    instances) and, for spd-ae, one with the training schedule and final loss."""
+    tr = manifest.get("training")
+    lines = [f"{c}: {r['instances_used']} used, {r['instances_skipped']} skipped, watertight={r['watertight']} "
+             f"manifold={r['manifold']}, " + _chamfer_text(r) for c, r in manifest["categories"].items()]
+    if tr:
+        lines.append(f"spd-ae: final loss {tr['final_loss']:.5f} after {tr['epochs']} epochs ({tr['steps']} steps, "
+                     f"batch {tr['batch']}, lr {tr['lr']:g} cosine, width {tr['width']:g}, {tr['shapes']} shapes)")
+    return "\n".join(lines)
 
 
 def _chamfer_text(r: dict) -> str:
