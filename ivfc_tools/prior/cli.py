@@ -36,7 +36,8 @@ from ..extras import available, install_hint
 @click.option("--ae-lr", type=click.FloatRange(0, None, min_open=True), default=None,
               help="spd-ae initial Adam learning rate, cosine-decayed to 1/100 of it (default 1e-3; SPD: 1e-4).")
 @click.option("--ae-width", type=click.FloatRange(0.05, 4.0), default=None,
-              help="spd-ae hidden-layer width factor (default 0.25; 1.0 = SPD's layer sizes, ~10x slower on CPU).")
+              help="spd-ae hidden-layer width factor (default 0.25; 1.0 = SPD's layer sizes, ~3x the CPU time "
+                   "per step).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of sampling and training.")
 @click.option("--mug-frame", type=click.Choice(["nocs", "spd"]), default="nocs", show_default=True,
               help="Frame of an imported SPD mug prior. SPD's mug prior lives in SPD's re-centred mug frame "

@@ -64,8 +64,7 @@ DEFAULT_STEPS = 2000
 DEFAULT_LR = 1e-3
 DEFAULT_BATCH = 32
 DEFAULT_WIDTH = 0.25
-"""Hidden-layer width factor by default (SPD: 1.0, ~10x the CPU time per step; a mean-shape prior of a few
-categories does not need it)."""
+"""Hidden-layer width factor by default (SPD: 1.0, measured ~3x the CPU time per step at 15 shapes)."""
 
 
 def schedule(m: int, epochs: int | None = None, lr: float | None = None, batch: int | None = None,
