@@ -93,8 +93,8 @@ def test_a_category_without_usable_meshes_exits_1(flat_meshes, tmp_path):
 def test_built_consensus_is_watertight_and_manifold(flat_meshes, tmp_path, method, recon):
     pytest.importorskip("pymeshlab") if recon == "pymeshlab" else None
     out = tmp_path / "P"
-    # pymeshlab's screened Poisson needs denser input than open3d's: from 256 points it closes only part of the
-    # bottle (watertight, mean distance 0.13 to the points); 1024 points, the default, give 0.015
+    # pymeshlab only decimates the voxel surface (as open3d does); it runs at the default 1024 points, open3d at
+    # 256 to keep the test short (from 256 points SPD's bottle misses the fidelity tolerance with either)
     n_points = "1024" if recon == "pymeshlab" else "256"
     args = ["--meshes", str(flat_meshes), "--layout", "flat", "--categories", "bottle", "--method", method,
             "--points", n_points, "--grid", "0.008", "--recon", recon, "--allow-topology", "--out", str(out)]
