@@ -6,8 +6,8 @@ of the 4096 surface samples, Gaussian jitter sigma 0.01 clipped at 0.02, random 
 (applied to input and target). Points are NOCS frame.
 
 Training defaults depend on the number of shapes m (:func:`schedule`): a fixed budget of optimiser steps
-rather than SPD's fixed epochs (SPD trains ~1000 epochs-worth of steps on ~1000s of ShapeNet shapes; 50 epochs
-of one 32-shape batch are 50 steps, far too few for a small set), Adam at lr 1e-3 with a cosine decay.
+rather than fixed epochs (100 epochs of a set that fits one 32-shape batch are 100 steps, far too few: the
+priors of three categories came out nearly one shape), Adam at lr 1e-3 with a cosine decay.
 """
 from __future__ import annotations
 
