@@ -8,6 +8,14 @@ import pytest
 SYNTH_TINY_SEED = 3
 
 
+@pytest.hookimpl(tryfirst=True)  # before `-m "not slow"` deselects
+def pytest_collection_modifyitems(items):
+    """A test that needs :func:`spd_priors` (a minute to build) is slow, marked or not."""
+    for item in items:
+        if "spd_priors" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def synth_tiny(tmp_path_factory) -> Path:
     """`ivfc synth --scale tiny --seed 3` output (every layout), written once per test session. Read-only."""
