@@ -27,7 +27,7 @@ from tqdm import tqdm
 from ..conventions import CATEGORIES
 from ..errors import IvfcError
 from ..extras import available, ensure
-from ..fsutil import atomic_path, file_sha256, package_versions, write_text
+from ..fsutil import atomic_open, file_sha256, package_versions, write_text
 from ..meshio import farthest_point_sampling, write_obj
 from . import chamfer, consensus, loading, preview, publish, report, sanity, topology
 
@@ -191,20 +191,8 @@ def build_priors(out, *args, **kwargs) -> dict:
     return manifest
 
 
-def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
-                spd_file=None, n_points: int = 1024, grid: float = 0.004, recon: str = "open3d",
-                 epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
-                 ae_n_in: int = 2048, ae_lr: float | None = None, ae_batch: int | None = None, ae_emb: int = 512,
-                 ae_width: float | None = None, allow_topology: bool = False, category_map=None,
-                 strict: bool = False, dataset_root=None, cache_dir=None) -> dict:
-    """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written).
-
-    Input models of implausible scale or orientation (:mod:`ivfc_tools.prior.sanity`) are listed in the
-    manifest (``inputs.meshes.warnings``) and the reports; ``strict`` makes the first one a BuildError.
-
-    Raises :class:`PriorCheckError` after writing every category (and the manifest) when a consensus mesh fails
-    :func:`ivfc_tools.prior.topology.check` (unless ``allow_topology``: the failures stay in the reports) or a
-    requested category has no usable mesh."""
+def _check_args(method, meshes, spd_file, mug_frame, categories, recon) -> None:
+    """BuildError for an unusable combination of options; the optional packages they need are present."""
     if method not in METHODS:
         raise BuildError(f"--method: unknown {method!r} (expected {', '.join(METHODS)})")
     if mug_frame not in MUG_FRAMES:
@@ -222,6 +210,110 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
         ensure("torch", "--method spd-ae")
     if recon == "pymeshlab":
         ensure("pymeshlab", "--recon pymeshlab")
+
+
+def _load_meshes(meshes: Path, method, layout, categories, category_map, dataset_root, cache_dir, strict, seed,
+                 n_points, progress) -> tuple[dict, dict[str, loading.CategoryClouds]]:
+    """Discover and sample the input meshes of ``categories`` -> (manifest ``inputs.meshes`` entry, category ->
+    CategoryClouds). BuildError for bad options, a ``strict`` warning, or no usable mesh at all."""
+    if not meshes.is_dir():
+        raise BuildError(f"{meshes}: --meshes is not a directory")
+    if cache_dir is not None and Path(cache_dir).resolve().is_relative_to(meshes.resolve()):
+        raise BuildError(f"{cache_dir}: --cache-dir must not be inside --meshes (nothing is written there)")
+    if dataset_root is not None and layout not in ("nocs-real", "auto"):
+        raise BuildError(f"--dataset-root applies to --layout nocs-real (not {layout})")
+    try:
+        cmap = loading.load_category_map(category_map) if category_map else {}
+        meta, conflicts, n_meta = loading.meta_category_map(dataset_root) if dataset_root else ({}, [], 0)
+    except ValueError as e:
+        raise BuildError(str(e)) from None
+    unknown = {c["model"]: c["reason"] for c in conflicts}
+    unassigned: list = []
+    resolved, found = loading.discover(meshes, layout, categories, {**meta, **cmap}, unassigned, unknown)
+    entry = {"dir": str(meshes), "layout": resolved, "unassigned": unassigned,
+             **({"category_map": {"path": str(category_map), "sha256": file_sha256(category_map)}}
+                if category_map else {}),
+             **({"dataset_root": {"path": str(dataset_root), "meta_files": n_meta, "models": len(meta),
+                                  "conflicts": conflicts}} if dataset_root else {})}
+    clouds = {}
+    for c in tqdm(categories, desc="load meshes", disable=not progress, unit="category"):
+        clouds[c] = loading.load_category(c, found[c], meshes, seed=seed, n_points=n_points, cache_dir=cache_dir)
+    entry["files"] = {c: {os.path.relpath(p, meshes): file_sha256(p) for p in clouds[c].used} for c in categories}
+    warns = [w for c in categories for w in clouds[c].warnings]
+    entry["warnings"] = warns
+    if strict and warns:
+        raise BuildError(f"{warns[0]['path']}: {warns[0]['warning']} (--strict; {len(warns)} warning(s) in all)")
+    if method != "import-spd" and not any(len(cc.used) for cc in clouds.values()):
+        n_skip = sum(len(cc.skipped) for cc in clouds.values())
+        first = next((s for cc in clouds.values() for s in cc.skipped), None)
+        why = f"; first: {first['path']}: {first['reason']}" if first else ""
+        raise BuildError(f"{meshes}: no usable meshes for {','.join(categories)} with layout {resolved} "
+                         f"({n_skip} skipped{why})")
+    return entry, clouds
+
+
+def _train_spd_ae(out: Path, clouds, categories, epochs, seed, progress, ae_n_in, ae_lr, ae_batch, ae_emb,
+                  ae_width) -> tuple[dict[str, np.ndarray], dict]:
+    """Train the SPD autoencoder on every used shape of ``categories`` and decode each category's mean embedding
+    -> (category -> prior (n_points, 3) NOCS, the manifest's ``training`` entry); writes ``out/spd_ae.pt``."""
+    import torch
+
+    from . import spd_ae
+
+    cats = [c for c in categories if len(clouds[c].used)]
+    dense = np.concatenate([clouds[c].dense for c in cats])
+    targets = np.concatenate([clouds[c].points for c in cats])
+    sched = spd_ae.schedule(len(dense), epochs=epochs, lr=ae_lr, batch=ae_batch)
+    ae_width = spd_ae.DEFAULT_WIDTH if ae_width is None else ae_width
+    bar = tqdm(total=sched["epochs"], desc="spd-ae epochs", disable=not progress, unit="epoch")
+
+    def tick(ep, loss):
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.4f}")
+
+    model, losses = spd_ae.train_ae(dense, targets, epochs=sched["epochs"], batch=sched["batch"], lr=sched["lr"],
+                                    seed=seed, progress=tick, n_in=ae_n_in, emb_dim=ae_emb, width=ae_width)
+    bar.close()
+    priors = {c: spd_ae.category_prior(model, clouds[c].dense, n_in=ae_n_in) for c in cats}
+    with atomic_open(out / "spd_ae.pt") as f:  # a file object: torch's fixed record names, not the temp file's
+        torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
+                    "categories": cats, "losses": losses}, f)
+    return priors, {"final_loss": losses[-1], "epochs": sched["epochs"], "steps": sched["steps"], "lr": sched["lr"],
+                    "lr_schedule": "cosine to lr/100", "batch": sched["batch"], "width": ae_width,
+                    "shapes": len(dense)}
+
+
+def _category_summary(out: Path, c: str, rep: dict) -> dict:
+    """The manifest's ``categories`` entry of one written category (from its report)."""
+    fid = rep["fidelity"]
+    return {"instances_used": len(rep["instances_used"]), "instances_skipped": len(rep["instances_skipped"]),
+            "watertight": rep["watertight"], "manifold": rep["manifold"], "genus": rep["topology"]["genus"],
+            "components": rep["topology"]["components"], "holes": fid["holes"]["count"],
+            **{k: fid[k] for k in ("prior_to_mesh_mean", "prior_to_mesh_p95", "prior_to_mesh_max",
+                                   "prior_within_tol", "mesh_area_within_tol")},
+            "failures": rep["failures"],
+            "prior_chamfer_mean": (rep["prior_chamfer"] or {}).get("mean"),
+            "prior_chamfer_max": (rep["prior_chamfer"] or {}).get("max"),
+            "files": {f: file_sha256(out / c / f) for f in
+                      ("prior_points.npy", "consensus.ply", "consensus.obj", "report.json", "preview.png")
+                      if (out / c / f).is_file()}}
+
+
+def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", categories=CATEGORIES,
+                spd_file=None, n_points: int = 1024, grid: float = 0.004, recon: str = "open3d",
+                epochs: int | None = None, seed: int = 0, mug_frame: str = "nocs", progress: bool = True,
+                ae_n_in: int = 2048, ae_lr: float | None = None, ae_batch: int | None = None, ae_emb: int = 512,
+                ae_width: float | None = None, allow_topology: bool = False, category_map=None,
+                strict: bool = False, dataset_root=None, cache_dir=None) -> dict:
+    """Build priors and consensus meshes for ``categories``; returns the manifest dict (also written).
+
+    Input models of implausible scale or orientation (:mod:`ivfc_tools.prior.sanity`) are listed in the
+    manifest (``inputs.meshes.warnings``) and the reports; ``strict`` makes the first one a BuildError.
+
+    Raises :class:`PriorCheckError` after writing every category (and the manifest) when a consensus mesh fails
+    :func:`ivfc_tools.prior.topology.check` (unless ``allow_topology``: the failures stay in the reports) or a
+    requested category has no usable mesh."""
+    _check_args(method, meshes, spd_file, mug_frame, categories, recon)
     epochs = DEFAULT_EPOCHS.get(method) if epochs is None else int(epochs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -230,40 +322,8 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
     clouds: dict[str, loading.CategoryClouds] = {}
     if meshes is not None:
         meshes = Path(meshes)
-        if not meshes.is_dir():
-            raise BuildError(f"{meshes}: --meshes is not a directory")
-        if cache_dir is not None and Path(cache_dir).resolve().is_relative_to(meshes.resolve()):
-            raise BuildError(f"{cache_dir}: --cache-dir must not be inside --meshes (nothing is written there)")
-        if dataset_root is not None and layout not in ("nocs-real", "auto"):
-            raise BuildError(f"--dataset-root applies to --layout nocs-real (not {layout})")
-        try:
-            cmap = loading.load_category_map(category_map) if category_map else {}
-            meta, conflicts, n_meta = loading.meta_category_map(dataset_root) if dataset_root else ({}, [], 0)
-        except ValueError as e:
-            raise BuildError(str(e)) from None
-        unknown = {c["model"]: c["reason"] for c in conflicts}
-        unassigned: list = []
-        resolved, found = loading.discover(meshes, layout, categories, {**meta, **cmap}, unassigned, unknown)
-        inputs["meshes"] = {"dir": str(meshes), "layout": resolved, "unassigned": unassigned,
-                            **({"category_map": {"path": str(category_map), "sha256": file_sha256(category_map)}}
-                               if category_map else {}),
-                            **({"dataset_root": {"path": str(dataset_root), "meta_files": n_meta,
-                                                 "models": len(meta), "conflicts": conflicts}}
-                               if dataset_root else {})}
-        for c in tqdm(categories, desc="load meshes", disable=not progress, unit="category"):
-            clouds[c] = loading.load_category(c, found[c], meshes, seed=seed, n_points=n_points, cache_dir=cache_dir)
-        inputs["meshes"]["files"] = {c: {os.path.relpath(p, meshes): file_sha256(p) for p in clouds[c].used}
-                                     for c in categories}
-        warns = [w for c in categories for w in clouds[c].warnings]
-        inputs["meshes"]["warnings"] = warns
-        if strict and warns:
-            raise BuildError(f"{warns[0]['path']}: {warns[0]['warning']} (--strict; {len(warns)} warning(s) in all)")
-        if method != "import-spd" and not any(len(cc.used) for cc in clouds.values()):
-            n_skip = sum(len(cc.skipped) for cc in clouds.values())
-            first = next((s for cc in clouds.values() for s in cc.skipped), None)
-            why = f"; first: {first['path']}: {first['reason']}" if first else ""
-            raise BuildError(f"{meshes}: no usable meshes for {','.join(categories)} with layout {resolved} "
-                             f"({n_skip} skipped{why})")
+        inputs["meshes"], clouds = _load_meshes(meshes, method, layout, categories, category_map, dataset_root,
+                                                cache_dir, strict, seed, n_points, progress)
 
     priors: dict[str, np.ndarray] = {}
     extra: dict = {}
@@ -276,33 +336,10 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
                       unit="category"):
             priors[c] = chamfer.chamfer_mean_prior(clouds[c].points, n_points=n_points, iters=epochs, seed=seed)
     else:
-        import torch
-
-        from . import spd_ae
-
-        cats = [c for c in categories if len(clouds[c].used)]
-        dense = np.concatenate([clouds[c].dense for c in cats])
-        targets = np.concatenate([clouds[c].points for c in cats])
-        sched = spd_ae.schedule(len(dense), epochs=epochs, lr=ae_lr, batch=ae_batch)
-        epochs, ae_lr, ae_batch = sched["epochs"], sched["lr"], sched["batch"]
-        ae_width = spd_ae.DEFAULT_WIDTH if ae_width is None else ae_width
-        bar = tqdm(total=epochs, desc="spd-ae epochs", disable=not progress, unit="epoch")
-
-        def tick(ep, loss):
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss:.4f}")
-
-        model, losses = spd_ae.train_ae(dense, targets, epochs=epochs, batch=ae_batch, lr=ae_lr, seed=seed,
-                                        progress=tick, n_in=ae_n_in, emb_dim=ae_emb, width=ae_width)
-        bar.close()
-        for c in cats:
-            priors[c] = spd_ae.category_prior(model, clouds[c].dense, n_in=ae_n_in)
-        with atomic_path(out / "spd_ae.pt") as tmp:
-            torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
-                        "categories": cats, "losses": losses}, tmp)
-        extra["training"] = {"final_loss": losses[-1], "epochs": epochs, "steps": sched["steps"], "lr": ae_lr,
-                             "lr_schedule": "cosine to lr/100", "batch": ae_batch, "width": ae_width,
-                             "shapes": len(dense)}
+        priors, extra["training"] = _train_spd_ae(out, clouds, categories, epochs, seed, progress, ae_n_in, ae_lr,
+                                                  ae_batch, ae_emb, ae_width)
+        t = extra["training"]
+        epochs, ae_lr, ae_batch, ae_width = t["epochs"], t["lr"], t["batch"], t["width"]
 
     check_in_nocs(priors)
     check_distinct(priors)
@@ -314,8 +351,7 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
                 "instances_used": cc.used if cc else [], "instances_skipped": cc.skipped if cc else [],
                 "instances_warnings": cc.warnings if cc else [],
                 "prior_chamfer": report.instance_chamfer(priors[c], inst, c), "training": extra.get("training")}
-        rep = write_category(out, c, priors[c], cc.points if cc else None, info, grid, recon, seed)
-        reports[c] = rep
+        reports[c] = write_category(out, c, priors[c], cc.points if cc else None, info, grid, recon, seed)
     missing = [c for c in categories if c not in priors]
     for c in missing:  # a category with no usable mesh: report what was skipped, keep any older outputs
         write_text(out / f"{c}.skipped.json", json.dumps(
@@ -331,23 +367,7 @@ def _build_into(out, method: str = "spd-ae", meshes=None, layout: str = "auto", 
         "inputs": inputs,
         "versions": package_versions(("numpy", "scipy", "trimesh", "open3d", "open3d-cpu", "pymeshlab", "torch",
                                       "ivfc"), python=True),
-        "categories": {c: {"instances_used": len(reports[c]["instances_used"]),
-                           "instances_skipped": len(reports[c]["instances_skipped"]),
-                           "watertight": reports[c]["watertight"], "manifold": reports[c]["manifold"],
-                           "genus": reports[c]["topology"]["genus"],
-                           "components": reports[c]["topology"]["components"],
-                           "holes": reports[c]["fidelity"]["holes"]["count"],
-                           "prior_to_mesh_mean": reports[c]["fidelity"]["prior_to_mesh_mean"],
-                           "prior_to_mesh_p95": reports[c]["fidelity"]["prior_to_mesh_p95"],
-                           "prior_to_mesh_max": reports[c]["fidelity"]["prior_to_mesh_max"],
-                           "prior_within_tol": reports[c]["fidelity"]["prior_within_tol"],
-                           "mesh_area_within_tol": reports[c]["fidelity"]["mesh_area_within_tol"],
-                           "failures": reports[c]["failures"],
-                           "prior_chamfer_mean": (reports[c]["prior_chamfer"] or {}).get("mean"),
-                           "prior_chamfer_max": (reports[c]["prior_chamfer"] or {}).get("max"),
-                           "files": {f: file_sha256(out / c / f) for f in
-                                     ("prior_points.npy", "consensus.ply", "consensus.obj", "report.json",
-                                      "preview.png") if (out / c / f).is_file()}} for c in reports},
+        "categories": {c: _category_summary(out, c, reports[c]) for c in reports},
         "categories_without_prior": missing,
         **extra,
     }

@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from ..errors import IvfcError, one_line
-from ..fsutil import atomic_path, remove_dead_temps, write_text
+from ..fsutil import atomic_open, remove_dead_temps, write_text
 from ..safeload import UnsafePickleError
 from . import distributed
 from .data import ShardDataset, category_mean_sizes, collate, list_shards
@@ -174,10 +174,11 @@ def _set_rng_state(st: dict) -> None:
 
 def save_atomic(obj, path: Path) -> None:
     """``torch.save`` through a unique temporary file (removed on failure: a full disk leaves no ``.tmp``);
-    TrainError naming ``path`` if it cannot be written."""
+    TrainError naming ``path`` if it cannot be written. Saved through a file object, so the zip's record names
+    are torch's fixed ``archive/`` rather than the temporary file's random name: same state, same bytes."""
     try:
-        with atomic_path(path) as tmp:
-            torch.save(obj, tmp)
+        with atomic_open(path) as f:
+            torch.save(obj, f)
     except OSError as e:
         raise TrainError(f"{path}: cannot write ({e.strerror or one_line(e)})") from None
     except RuntimeError as e:  # torch's zip writer reports a full disk as RuntimeError
