@@ -82,6 +82,17 @@ def test_stop_mid_epoch_then_resume_is_exact(shards, full, tmp_path):
     assert_same_run(full, run)
 
 
+def test_the_same_run_writes_the_same_checkpoint_bytes(shards, tmp_path):
+    """No run-specific bytes in checkpoint.pt (torch.save's zip record names once came from the temporary file's
+    random name)."""
+    run = tmp_path / "run"
+    T.train(_cfg(shards, run, iters=3), progress=False)
+    first = (run / T.CHECKPOINT).read_bytes()
+    shutil.rmtree(run)
+    T.train(_cfg(shards, run, iters=3), progress=False)
+    assert (run / T.CHECKPOINT).read_bytes() == first
+
+
 def test_killed_after_a_checkpoint_with_two_workers_resumes_exactly(shards, full, tmp_path):
     """A run that checkpointed at iteration 3 (an epoch boundary) and died at 7: its log lines 4..7 are dropped
     and iterations 4..9 replayed, with 2 DataLoader workers (the reference used none)."""
