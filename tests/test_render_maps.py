@@ -24,7 +24,7 @@ from ivfc_tools.shards.exr import read_exr
 from ivfc_tools.shards.sample import SampleMeta
 from ivfc_tools.shards.writer import encode_sample
 
-from helpers.render_fixtures import fixture_consensus, fixture_models, make_scenes
+from helpers.render_fixtures import fixture_consensus, fixture_models, make_scenes, render_in_process
 
 PARAMS = MapParams(map_size=96, rgb_size=128)
 SCENES = dict(n_frames=3, per_frame=3, seed=3, width=640, height=480)
@@ -41,19 +41,7 @@ def scenes(tmp_path_factory):
 
 
 def _render_all(backend_name, frames, params=PARAMS):
-    be = make_backend(backend_name, params.map_size, params.map_size)
-    for name, m in fixture_models().items():
-        be.add_mesh(name, m)
-    for cat, m in fixture_consensus().items():
-        be.add_mesh("c:" + cat, m)
-    out = []
-    for f in frames:
-        color, ids = read_color(f.color_path), read_mask(f.mask_path)
-        for inst in f.instances:
-            out.append((f, inst, render_instance(be, f, inst, color, ids, params,
-                                                 inst.model, "c:" + inst.category)))
-    be.close()
-    return out
+    return render_in_process(backend_name, frames, params)
 
 
 def _platform_here() -> str:

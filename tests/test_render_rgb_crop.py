@@ -10,14 +10,13 @@ import torch
 
 from ivfc_tools import conventions as cv
 from ivfc_tools.crop import CropBox, crop_bilinear, crop_bilinear_reference, crop_box, crop_rgb, crop_window, pixel_box
-from ivfc_tools.datasets.io import read_color, read_mask
-from ivfc_tools.render.backends import make_backend
-from ivfc_tools.render.maps import MapParams, render_instance
+from ivfc_tools.datasets.io import read_color
+from ivfc_tools.render.maps import MapParams
 from ivfc_tools.shards.sample import CropMeta, SampleMeta
 from ivfc_tools.shards.writer import ShardWriter, encode_sample
 from ivfc_tools.train import data as D
 
-from helpers.render_fixtures import fixture_consensus, fixture_models, make_scenes
+from helpers.render_fixtures import make_scenes, render_in_process
 
 torch.set_num_threads(1)
 
@@ -107,18 +106,9 @@ def scenes(tmp_path_factory):
 
 
 def _render(frames, params):
-    be = make_backend("raycast", params.map_size, params.map_size)
-    for name, m in fixture_models().items():
-        be.add_mesh(name, m)
-    for cat, m in fixture_consensus().items():
-        be.add_mesh("c:" + cat, m)
-    out = []
-    for f in frames:
-        color, ids = read_color(f.color_path), read_mask(f.mask_path)
-        for inst in f.instances:
-            out.append((f, color, render_instance(be, f, inst, color, ids, params, inst.model, "c:" + inst.category)))
-    be.close()
-    return out
+    """[(frame, its colour image, Sample)] of every instance (helpers.render_fixtures.render_in_process)."""
+    colors = {f.frame: read_color(f.color_path) for f in frames}
+    return [(f, colors[f.frame], smp) for f, _, smp in render_in_process("raycast", frames, params)]
 
 
 def test_rendered_samples_record_their_rgb_crop_and_the_trainer_reads_it(scenes, tmp_path):

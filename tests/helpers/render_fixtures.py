@@ -131,3 +131,24 @@ def render_config(root, out, **kw):
     kw = {"backend": "raycast", "shard_size": 4, "progress": False, **kw}
     return RenderConfig(dataset="real275", split="test", root=str(root), priors=Path(root) / "PRIORS", out=out,
                         params=MapParams(**RENDER_PARAMS), **kw)
+
+
+def render_in_process(backend_name: str, frames, params) -> list[tuple]:
+    """Every instance of ``frames`` rendered in this process by ``render_instance`` on a fresh ``backend_name``
+    backend holding the fixture models and consensus meshes -> [(frame, instance, Sample)]."""
+    from ivfc_tools.datasets.io import read_color, read_mask
+    from ivfc_tools.render.backends import make_backend
+    from ivfc_tools.render.maps import render_instance
+
+    be = make_backend(backend_name, params.map_size, params.map_size)
+    for name, m in fixture_models().items():
+        be.add_mesh(name, m)
+    for cat, m in fixture_consensus().items():
+        be.add_mesh("c:" + cat, m)
+    out = []
+    for f in frames:
+        color, ids = read_color(f.color_path), read_mask(f.mask_path)
+        for inst in f.instances:
+            out.append((f, inst, render_instance(be, f, inst, color, ids, params, inst.model, "c:" + inst.category)))
+    be.close()
+    return out
